@@ -18,8 +18,8 @@
 //! - Receivers go in blocks of 4 x 4 pixels. For a block, the pyramid is walked from the
 //!   top: a tile whose radius is at most theta times the distance from c to the block's
 //!   bounding box is far and enters the block's list as one summary; other tiles open into
-//!   their children, down to single pixels, which are summed exactly with the same table
-//!   and f32 distances as the all-pairs path.
+//!   their children, down to 4 x 4 tiles, whose sixteen pixels are one chunk of SIMD lanes
+//!   summed exactly with the same table and f32 distances as the all-pairs path.
 //! - A summary is not evaluated at its centroid alone (that misses the curvature of Rd, an
 //!   error of order (radius / distance)^2, 5e-3 of the image at theta 0.3): the squared
 //!   distances of its points from a receiver have mean u + tr M and variance 4 x^T M x, so
@@ -27,10 +27,13 @@
 //!   variance, through G, its integral (an exact quartic per table bin). That is right to
 //!   second order where Rd is smooth and splits a tile across a jump of a
 //!   piecewise-constant profile instead of putting it on one side.
-//! - The opening angle is 0.4 for smooth profiles and 0.2 when a channel is a raw
-//!   piecewise-constant expansion; the tests measure the image against the exact sum
-//!   (every Jensen material at two scales, raw and Hermite profiles): at most 1e-3
-//!   relative RMS over the mask. `exact: true` keeps the all-pairs sum.
+//! - The opening angle is 0.4; when a channel is a raw piecewise-constant expansion, 4 x 4
+//!   tiles are always exact, since the box model is only first-order right across a jump
+//!   for so few points. The tests measure the image against the exact sum (every Jensen
+//!   material at two scales, raw and Hermite profiles): at most 1e-3 relative RMS over the
+//!   mask. `exact: true` keeps the all-pairs sum.
+//! - Near chunks and far summaries are evaluated 16 lanes at a time with gathers from
+//!   coefficient-major tables ([`NearTable`], [`Integral`]).
 //!
 //! Every receiver's sum is made by one thread, in a fixed order, so both paths are
 //! deterministic.
@@ -46,8 +49,8 @@ use serde::Deserialize;
 use crate::assemble::irradiance_maps::{check_eta, compute, light_directions, resolve_eta};
 use crate::assemble::system::basis_grid;
 use crate::pairs::{
-    check_surface, dispatch, mask_width_px, pair_u, sweep, Binner, Chunk, Consumer, Kernel, ProfileTable, Receivers,
-    Sources, TableRender, TableRow, LANES,
+    check_surface, dispatch, mask_width_px, pair_u, sweep, Binner, Kernel, ProfileTable, Receivers, Sources,
+    TableRender, TableRow, LANES,
 };
 
 /// Quantum 0 of the table is u < 2^-12 px^2 (r < 1/64 pixel, where only a pixel's own pair
@@ -296,16 +299,27 @@ pub(crate) fn forward(src: &Sources, rec: &Receivers, table: &ProfileTable) -> V
     out
 }
 
-/// Opening angles of the far field: a tile is summarised for a block of receivers when its
-/// radius (largest distance of one of its weighted points from its centroid) is at most
-/// theta times the distance from its centroid to the receivers' bounding box. Measured by
-/// the accuracy tests below on a 200-pixel sphere: with the second-order summaries, smooth
-/// profiles (every Jensen dipole at two scales, a Hermite curve) stay below 7e-4 relative
-/// RMS at 0.4; a piecewise-constant profile's jumps make a first-order error (a tile of
-/// 4 x 4 pixels is four points along a direction, not the box of distances its summary
-/// assumes), about 1.5e-3 at 0.4 and 8e-4 at 0.2, so jumps get the smaller angle.
-pub const THETA_SMOOTH: f64 = 0.4;
-pub const THETA_JUMPS: f64 = 0.2;
+/// When a tile may stand for its points, for smooth profiles and for profiles with jumps.
+/// A tile is summarised for a block of receivers when its radius (largest distance of one
+/// of its weighted points from its centroid) is at most theta times the distance from its
+/// centroid to the receivers' bounding box. Measured by the accuracy tests below on a
+/// 200-pixel sphere: with the second-order summaries, smooth profiles (every Jensen dipole
+/// at two scales, a Hermite curve) stay below 7e-4 relative RMS at theta 0.4 from 4 x 4
+/// tiles up. A piecewise-constant profile's jumps make a first-order error on 4 x 4 tiles
+/// (four points along a direction, not the box of distances the summary assumes): 1.5e-3
+/// at 0.4, 8e-4 at 0.2. From 16 x 16 tiles up the points fill the box and the same 0.4
+/// gives 4e-4, so for jumps 4 x 4 tiles stay exact (and cost no more as 16 near points
+/// than as one far summary).
+pub(crate) const OPEN_SMOOTH: Opening = Opening { theta: 0.4, min_level: 1 };
+pub(crate) const OPEN_JUMPS: Opening = Opening { theta: 0.4, min_level: 2 };
+
+/// When a tile may stand for its points: from level `min_level` up (level l tiles are 4^l
+/// pixels wide), when its radius is at most `theta` times its distance from the receivers.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct Opening {
+    pub theta: f64,
+    pub min_level: usize,
+}
 
 /// Children per side of a tile: level l tiles are 4^l pixels wide.
 const FANOUT: usize = 4;
@@ -318,24 +332,24 @@ const RECEIVER_BLOCK: usize = 4;
 pub(crate) enum Accuracy {
     /// Every pair, as assembly sees them: a raw profile renders to exactly `A w`.
     Exact,
-    /// The far field with the opening angle the profile needs for 1e-3 relative RMS
-    /// ([`THETA_SMOOTH`] or [`THETA_JUMPS`]).
+    /// The far field with the opening the profile needs for 1e-3 relative RMS
+    /// ([`OPEN_SMOOTH`] or [`OPEN_JUMPS`]).
     Fast,
 }
 
-/// The opening angle [`Accuracy::Fast`] uses: the smaller one if any channel is rendered
-/// from a raw piecewise-constant expansion (the representation [`ChannelProfile::eval`]
-/// picks: a smoothed curve, then a dipole, then the raw weights).
-fn fast_theta(profile: &Profile) -> f64 {
+/// The opening [`Accuracy::Fast`] uses: [`OPEN_JUMPS`] if any channel is rendered from a raw
+/// piecewise-constant expansion (the representation [`ChannelProfile::eval`] picks: a
+/// smoothed curve, then a dipole, then the raw weights), else [`OPEN_SMOOTH`].
+fn fast_opening(profile: &Profile) -> Opening {
     let jumps = profile.channels.iter().any(|c| {
         c.smooth.is_none()
             && c.dipole.is_none()
             && c.raw.as_ref().is_some_and(|(b, _)| b.kind == bssrdf_api::BasisKind::PiecewiseConstant)
     });
     if jumps {
-        THETA_JUMPS
+        OPEN_JUMPS
     } else {
-        THETA_SMOOTH
+        OPEN_SMOOTH
     }
 }
 
@@ -358,13 +372,19 @@ struct TileSide {
 }
 
 /// Tiles of 4 x 4 children, level by level up to one tile, per side; level 0 holds the
-/// pixels themselves.
+/// pixels themselves. The pixels of each level-1 tile are also laid out as one chunk of
+/// [`LANES`] points (zero weight where the tile has no object pixel), so that the near field
+/// is a list of chunks, read in place.
 struct Pyramid {
     /// Per level: grid columns, then the front and back tiles row-major.
     levels: Vec<(usize, [Vec<TileSide>; 2])>,
     /// Grid sizes per level (columns, rows).
     sizes: Vec<(usize, usize)>,
+    /// Chunk `side * n1 + t` holds the points of level-1 tile t of `side` (n1 tiles a side).
+    chunks: Points,
 }
+
+const _: () = assert!(FANOUT * FANOUT == LANES, "a level-1 tile must fill one chunk");
 
 impl Pyramid {
     fn new(src: &Sources, width: usize, height: usize) -> Pyramid {
@@ -379,7 +399,7 @@ impl Pyramid {
         }
         let mut levels = vec![(width, base)];
         let mut sizes = vec![(width, height)];
-        while sizes.last().is_some_and(|&(w, h)| w > 1 || h > 1) {
+        while levels.len() < 2 || sizes.last().is_some_and(|&(w, h)| w > 1 || h > 1) {
             let (cw, ch) = *sizes.last().expect("sizes are never empty");
             let children = &levels.last().expect("levels are never empty").1;
             let (w, h) = (cw.div_ceil(FANOUT), ch.div_ceil(FANOUT));
@@ -394,12 +414,29 @@ impl Pyramid {
             levels.push((w, tiles));
             sizes.push((w, h));
         }
-        Pyramid { levels, sizes }
+        let (w1, h1) = sizes[1];
+        let mut chunks = Points::default();
+        for side in 0..2 {
+            for t in 0..w1 * h1 {
+                let pixels = &levels[0].1[side];
+                let kids: Vec<usize> = child_indices(t % w1, t / w1, width, height).collect();
+                // Empty slots repeat a real position (distances stay inside the table) with
+                // zero weight.
+                let filler = kids.iter().find(|&&i| pixels[i].w > 0.0).map_or([0.0; 3], |&i| pixels[i].c);
+                for slot in 0..LANES {
+                    match kids.get(slot).map(|&i| &pixels[i]).filter(|px| px.w > 0.0) {
+                        Some(px) => chunks.push(px.c, px.k),
+                        None => chunks.push(filler, [0.0; 4]),
+                    }
+                }
+            }
+        }
+        Pyramid { levels, sizes, chunks }
     }
 
     /// Append to `near` and `far` what a receiver inside the box [lo, hi] sees of tile `t`
-    /// of `level`: the tile's summary if it is far enough, else its children's, down to
-    /// single pixels.
+    /// of `level` >= 1: the tile's summary if it is far enough, else its children's, down to
+    /// level-1 tiles, whose points are exact (a chunk index in `near`).
     #[allow(clippy::too_many_arguments)]
     fn gather(
         &self,
@@ -408,8 +445,8 @@ impl Pyramid {
         t: usize,
         lo: [f64; 3],
         hi: [f64; 3],
-        theta: f64,
-        near: &mut Points,
+        open: Opening,
+        near: &mut Vec<u32>,
         far: &mut FarPoints,
     ) {
         let (w, tiles) = &self.levels[level];
@@ -417,18 +454,18 @@ impl Pyramid {
         if tile.w == 0.0 {
             return;
         }
-        if level == 0 || tile.rad == 0.0 {
-            // One point (or coincident ones): exact, whatever the distance.
-            near.push(tile.c, tile.k);
+        if tile.rad > 0.0 && level >= open.min_level && tile.rad <= open.theta * box_distance(tile.c, lo, hi) {
+            far.push(tile);
             return;
         }
-        if tile.rad <= theta * box_distance(tile.c, lo, hi) {
-            far.push(tile);
+        if level == 1 {
+            let (w1, h1) = self.sizes[1];
+            near.push((side * w1 * h1 + t) as u32);
             return;
         }
         let (cw, ch) = self.sizes[level - 1];
         for i in child_indices(t % w, t / w, cw, ch) {
-            self.gather(level - 1, side, i, lo, hi, theta, near, far);
+            self.gather(level - 1, side, i, lo, hi, open, near, far);
         }
     }
 }
@@ -473,15 +510,14 @@ fn box_distance(p: [f64; 3], lo: [f64; 3], hi: [f64; 3]) -> f64 {
     (0..3).map(|d| (lo[d] - p[d]).max(p[d] - hi[d]).max(0.0).powi(2)).sum::<f64>().sqrt()
 }
 
-/// One-sided exact point sources, SoA, padded with zero-weight copies to a multiple of two
-/// chunks: [`sweep_points`] feeds one chunk as the "front" and the next as the "back" of a
-/// [`Chunk`], so [`TableRender`] serves unchanged.
+/// Exact point sources of the near field (front and back alike), SoA, in chunks of
+/// [`LANES`].
 #[derive(Default)]
 struct Points {
     x: Vec<f32>,
     y: Vec<f32>,
     z: Vec<f32>,
-    k: Vec<[f64; 4]>,
+    k: [Vec<f64>; 3],
 }
 
 impl Points {
@@ -491,22 +527,71 @@ impl Points {
         self.x.push(c[0] as f32);
         self.y.push(c[1] as f32);
         self.z.push(c[2] as f32);
-        self.k.push(k);
-    }
-
-    fn pad(&mut self) {
-        // A real position keeps padded distances inside the table; the weight is zero.
-        let (x, y, z) = match self.x.last() {
-            Some(&x) => (x, self.y[self.y.len() - 1], self.z[self.z.len() - 1]),
-            None => (0.0, 0.0, 0.0),
-        };
-        while !self.x.len().is_multiple_of(2 * LANES) {
-            self.x.push(x);
-            self.y.push(y);
-            self.z.push(z);
-            self.k.push([0.0; 4]);
+        for (v, k) in self.k.iter_mut().zip(k) {
+            v.push(k);
         }
     }
+}
+
+/// The [`ProfileTable`] stored coefficient by coefficient, for [`near_sum`]'s gathers.
+struct NearTable {
+    binner: Binner,
+    /// `coef[k][c][bin]`: coefficient k of channel c's cubic in t.
+    coef: [[Vec<f32>; 3]; 4],
+    /// Leading coefficients that are not all zero (1 for a piecewise-constant profile).
+    terms: usize,
+}
+
+impl NearTable {
+    fn new(table: &ProfileTable) -> NearTable {
+        let coef: [[Vec<f32>; 3]; 4] =
+            std::array::from_fn(|k| std::array::from_fn(|c| table.coef.iter().map(|row| row.0[4 * k + c]).collect()));
+        let terms = (1..=4).rev().find(|&n| coef[n - 1].iter().any(|v| v.iter().any(|&x| x != 0.0))).unwrap_or(1);
+        NearTable { binner: table.binner, coef, terms }
+    }
+}
+
+/// Sum over the near chunks of `pts` of K Rd, seen from receiver (rx, ry, rz): the arithmetic
+/// of [`TableRender`] (the same f32 distances, bins and cubics), lane by lane.
+#[inline(always)]
+fn near_sum(table: &NearTable, pts: &Points, chunks: &[u32], rx: f32, ry: f32, rz: f32) -> [f64; 3] {
+    match table.terms {
+        1 => near_terms::<1>(table, pts, chunks, rx, ry, rz),
+        _ => near_terms::<4>(table, pts, chunks, rx, ry, rz),
+    }
+}
+
+#[inline(always)]
+fn near_terms<const N: usize>(table: &NearTable, pts: &Points, chunks: &[u32], rx: f32, ry: f32, rz: f32) -> [f64; 3] {
+    let binner = &table.binner;
+    let last = table.coef[0][0].len() - 1;
+    let lanes32 = |v: &[f32], j0: usize| -> [f32; LANES] { v[j0..j0 + LANES].try_into().expect("padded to chunks") };
+    let lanes64 = |v: &[f64], j0: usize| -> [f64; LANES] { v[j0..j0 + LANES].try_into().expect("padded to chunks") };
+    let mut acc = [[0f64; LANES]; 3];
+    for &chunk in chunks {
+        let j0 = chunk as usize * LANES;
+        let (x, y, z) = (lanes32(&pts.x, j0), lanes32(&pts.y, j0), lanes32(&pts.z, j0));
+        let mut idx = [0usize; LANES];
+        let mut t = [0f32; LANES];
+        for l in 0..LANES {
+            let u = pair_u(rx, ry, rz, x[l], y[l], z[l]);
+            idx[l] = (binner.index(u, u.sqrt()) as usize).min(last);
+            t[l] = binner.local_t(u);
+        }
+        // SAFETY: every index is clamped to the table's rows.
+        let at = |v: &Vec<f32>, l: usize| unsafe { *v.get_unchecked(idx[l]) };
+        for c in 0..3 {
+            let k = lanes64(&pts.k[c], j0);
+            for l in 0..LANES {
+                let mut v = at(&table.coef[N - 1][c], l);
+                for q in (0..N - 1).rev() {
+                    v = v * t[l] + at(&table.coef[q][c], l);
+                }
+                acc[c][l] += v as f64 * k[l];
+            }
+        }
+    }
+    std::array::from_fn(|c| acc[c].iter().sum())
 }
 
 /// Tile summaries for the far field, SoA in f64.
@@ -535,6 +620,11 @@ impl FarPoints {
         self.trace.len()
     }
 
+    fn clear(&mut self) {
+        self.c.iter_mut().chain(&mut self.k).chain(&mut self.m).for_each(Vec::clear);
+        self.trace.clear();
+    }
+
     /// Pad to whole chunks with zero-weight copies of the last tile (far from every
     /// receiver of the block, as the tile is).
     fn pad(&mut self) {
@@ -552,70 +642,59 @@ impl FarPoints {
     }
 }
 
-/// Feed all `pts` (padded) seen from receiver (rx, ry, rz) to `consumer`, two chunks at a time.
-#[inline(always)]
-fn sweep_points<C: Consumer>(pts: &Points, rx: f32, ry: f32, rz: f32, consumer: &mut C) {
-    const PAIR: usize = 2 * LANES;
-    for n in 0..pts.x.len() / PAIR {
-        let j0 = n * PAIR;
-        let (x, y, z) = (&pts.x[j0..j0 + PAIR], &pts.y[j0..j0 + PAIR], &pts.z[j0..j0 + PAIR]);
-        let mut uf = [0f32; LANES];
-        let mut ub = [0f32; LANES];
-        for l in 0..LANES {
-            uf[l] = pair_u(rx, ry, rz, x[l], y[l], z[l]);
-            ub[l] = pair_u(rx, ry, rz, x[LANES + l], y[LANES + l], z[LANES + l]);
-        }
-        let chunk = Chunk {
-            j0,
-            uf: &uf,
-            ub: &ub,
-            kf: pts.k[j0..j0 + LANES].try_into().expect("padded to whole chunks"),
-            kb: pts.k[j0 + LANES..j0 + PAIR].try_into().expect("padded to whole chunks"),
-        };
-        consumer.chunk(&chunk);
-    }
-}
-
 /// G(u) = the integral of the tabulated g(u') = Rd(sqrt(u')) du' from 0 to u, per channel, in
 /// f64: a quartic per bin of the [`ProfileTable`] on top of the integral up to the bin. The
 /// far field averages g over an interval of u through differences of G, which is
 /// continuous where the profile jumps.
+///
+/// Rows are stored field by field (one array per coefficient) so that [`far_sum`] reads
+/// them for a chunk of lanes with vector gathers.
 struct Integral {
     binner: Binner,
-    rows: Vec<IntegralRow>,
+    /// Per bin: the start of its quantum and the inverse of the quantum's width in u.
+    u0: Vec<f64>,
+    inv_width: Vec<f64>,
+    /// G(u) = base + (u - u0) (p0 + t (p1 + t (p2 + t p3))), t = (u - u0) / width.
+    base: [Vec<f64>; 3],
+    p: [[Vec<f64>; 3]; 4],
+    /// Number of leading p_k that are not all zero: 1 for a piecewise-constant profile,
+    /// whose G is linear in each bin, so that its far field reads a third of the rows.
+    terms: usize,
     /// Beyond `u_top` (the table's range), G grows linearly with the last value of g.
     u_top: f64,
     g_top: [f64; 3],
     int_top: [f64; 3],
 }
 
-#[derive(Clone, Copy, Default)]
-struct IntegralRow {
-    /// Start of the bin's quantum, its width in u and the inverse of that.
-    u0: f64,
-    width: f64,
-    inv_width: f64,
-    /// G(u) = base + width * t (p0 + t (p1 + t (p2 + t p3))), t = (u - u0) / width.
-    base: [f64; 3],
-    p: [[f64; 3]; 4],
-}
-
 impl Integral {
     fn new(table: &ProfileTable, max_u: f64) -> Integral {
         let binner = table.binner;
         let info = binner.bin_info();
-        let mut rows = vec![IntegralRow::default(); info.len()];
+        let bins = info.len();
+        let zeros = || vec![0.0; bins];
+        let mut me = Integral {
+            binner,
+            u0: zeros(),
+            inv_width: vec![1.0; bins],
+            base: std::array::from_fn(|_| zeros()),
+            p: std::array::from_fn(|_| std::array::from_fn(|_| zeros())),
+            terms: 4,
+            u_top: max_u,
+            g_top: [0.0; 3],
+            int_top: [0.0; 3],
+        };
         let mut acc = [0f64; 3];
-        let live: Vec<usize> = (0..info.len()).filter(|&b| info[b].is_some()).collect();
+        let live: Vec<usize> = (0..bins).filter(|&b| info[b].is_some()).collect();
         for (n, &b) in live.iter().enumerate() {
             let bi = info[b].expect("live bins have info");
             let (u0, u1) = binner.quantum_span(bi.quantum);
             let width = u1 - u0;
             let coef = &table.coef[b].0;
-            let mut row = IntegralRow { u0, width, inv_width: 1.0 / width, ..Default::default() };
+            me.u0[b] = u0;
+            me.inv_width[b] = 1.0 / width;
             for c in 0..3 {
                 for k in 0..4 {
-                    row.p[k][c] = coef[4 * k + c] as f64 / (k + 1) as f64;
+                    me.p[k][c][b] = coef[4 * k + c] as f64 / (k + 1) as f64;
                 }
             }
             let lo = bi.r_lo * bi.r_lo;
@@ -623,38 +702,75 @@ impl Integral {
                 Some(&next) => info[next].expect("live").r_lo.powi(2),
                 None => max_u.max(lo),
             };
-            let at = |row: &IntegralRow, u: f64, c: usize| {
-                let t = (u - row.u0) / row.width;
-                row.width * t * (row.p[0][c] + t * (row.p[1][c] + t * (row.p[2][c] + t * row.p[3][c])))
-            };
             for (c, acc) in acc.iter_mut().enumerate() {
-                row.base[c] = *acc - at(&row, lo, c);
-                *acc += at(&row, hi, c) - at(&row, lo, c);
+                let (at_lo, at_hi) = (me.quartic(b, c, lo), me.quartic(b, c, hi));
+                me.base[c][b] = *acc - at_lo;
+                *acc += at_hi - at_lo;
             }
-            rows[b] = row;
         }
-        let u_top = max_u;
-        let mut me = Integral { binner, rows, u_top, g_top: [0.0; 3], int_top: [0.0; 3] };
-        let g = table.eval(u_top as f32);
+        me.terms = (1..=4).rev().find(|&n| me.p[n - 1].iter().any(|v| v.iter().any(|&x| x != 0.0))).unwrap_or(1);
+        let g = table.eval(max_u as f32);
         me.g_top = std::array::from_fn(|c| g[c] as f64);
-        me.int_top = me.eval(u_top);
+        me.int_top = std::array::from_fn(|c| me.base[c][me.bin(max_u)] + me.quartic(me.bin(max_u), c, max_u));
         me
     }
 
-    /// G(u) per channel, u >= 0.
+    /// The bin of u (clamped to the rows).
     #[inline(always)]
-    fn eval(&self, u: f64) -> [f64; 3] {
-        if u > self.u_top {
-            return std::array::from_fn(|c| self.int_top[c] + self.g_top[c] * (u - self.u_top));
-        }
+    fn bin(&self, u: f64) -> usize {
         let uf = u as f32;
-        let b = (self.binner.index(uf, uf.sqrt()) as usize).min(self.rows.len() - 1);
-        // SAFETY: b is clamped to the rows.
-        let row = unsafe { self.rows.get_unchecked(b) };
-        let t = (u - row.u0) * row.inv_width;
-        std::array::from_fn(|c| {
-            row.base[c] + row.width * t * (row.p[0][c] + t * (row.p[1][c] + t * (row.p[2][c] + t * row.p[3][c])))
-        })
+        (self.binner.index(uf, uf.sqrt()) as usize).min(self.u0.len() - 1)
+    }
+
+    /// G(u) - base of bin b, channel c.
+    #[inline(always)]
+    fn quartic(&self, b: usize, c: usize, u: f64) -> f64 {
+        let d = u - self.u0[b];
+        let t = d * self.inv_width[b];
+        let p = |k: usize| self.p[k][c][b];
+        d * (p(0) + t * (p(1) + t * (p(2) + t * p(3))))
+    }
+
+    /// G per channel at LANES values of u >= 0: `out[c][l]`.
+    #[inline(always)]
+    fn eval_lanes(&self, u: &[f64; LANES], out: &mut [[f64; LANES]; 3]) {
+        match self.terms {
+            1 => self.eval_terms::<1>(u, out),
+            _ => self.eval_terms::<4>(u, out),
+        }
+    }
+
+    /// [`Integral::eval_lanes`] with the first `N` terms of the polynomial (the others
+    /// being zero): the same sum, fewer gathers.
+    #[inline(always)]
+    fn eval_terms<const N: usize>(&self, u: &[f64; LANES], out: &mut [[f64; LANES]; 3]) {
+        let last = self.u0.len() - 1;
+        let mut idx = [0usize; LANES];
+        for l in 0..LANES {
+            let uf = u[l] as f32;
+            idx[l] = (self.binner.index(uf, uf.sqrt()) as usize).min(last);
+        }
+        // SAFETY: every index is clamped to the rows, and all arrays have one entry per row.
+        let at = |v: &Vec<f64>, l: usize| unsafe { *v.get_unchecked(idx[l]) };
+        let mut d = [0f64; LANES];
+        let mut t = [0f64; LANES];
+        for l in 0..LANES {
+            d[l] = u[l] - at(&self.u0, l);
+            if N > 1 {
+                t[l] = d[l] * at(&self.inv_width, l);
+            }
+        }
+        for c in 0..3 {
+            for l in 0..LANES {
+                let mut poly = at(&self.p[N - 1][c], l);
+                for k in (0..N - 1).rev() {
+                    poly = at(&self.p[k][c], l) + t[l] * poly;
+                }
+                let inside = at(&self.base[c], l) + d[l] * poly;
+                let beyond = self.int_top[c] + self.g_top[c] * (u[l] - self.u_top);
+                out[c][l] = if u[l] > self.u_top { beyond } else { inside };
+            }
+        }
     }
 }
 
@@ -669,53 +785,55 @@ impl Integral {
 /// it, instead of putting the whole tile on one side.
 #[inline(always)]
 fn far_sum(int: &Integral, far: &FarPoints, r: [f64; 3]) -> [f64; 3] {
-    // Chunks of LANES points: the arithmetic before and after the table reads runs in
-    // vector registers, and each lane keeps its own partial sums (a fixed order).
-    let mut acc = [[0f64; 3]; LANES];
+    // Chunks of LANES points, every step lane-wise in vector registers (the table reads
+    // are gathers), and each lane keeps its own partial sums (a fixed order).
+    let mut acc = [[0f64; LANES]; 3];
     let n = far.len();
     debug_assert!(n.is_multiple_of(LANES) && far.c.iter().chain(&far.k).chain(&far.m).all(|v| v.len() == n));
+    let (mut glo, mut ghi) = ([[0f64; LANES]; 3], [[0f64; LANES]; 3]);
+    let lanes = |v: &[f64], j0: usize| -> [f64; LANES] { v[j0..j0 + LANES].try_into().expect("padded to chunks") };
     for j0 in (0..n).step_by(LANES) {
+        let c: [[f64; LANES]; 3] = std::array::from_fn(|d| lanes(&far.c[d], j0));
+        let m: [[f64; LANES]; 6] = std::array::from_fn(|e| lanes(&far.m[e], j0));
+        let trace = lanes(&far.trace, j0);
         let mut lo = [0f64; LANES];
         let mut hi = [0f64; LANES];
         for l in 0..LANES {
-            let j = j0 + l;
-            let x = [far.c[0][j] - r[0], far.c[1][j] - r[1], far.c[2][j] - r[2]];
+            let x = [c[0][l] - r[0], c[1][l] - r[1], c[2][l] - r[2]];
             let u = x[0] * x[0] + x[1] * x[1] + x[2] * x[2];
-            let m = |e: usize| far.m[e][j];
-            let q = x[0] * x[0] * m(0)
-                + x[1] * x[1] * m(1)
-                + x[2] * x[2] * m(2)
-                + 2.0 * (x[0] * x[1] * m(3) + x[0] * x[2] * m(4) + x[1] * x[2] * m(5));
-            let mean = u + far.trace[j];
+            let q = x[0] * x[0] * m[0][l]
+                + x[1] * x[1] * m[1][l]
+                + x[2] * x[2] * m[2][l]
+                + 2.0 * (x[0] * x[1] * m[3][l] + x[0] * x[2] * m[4][l] + x[1] * x[2] * m[5][l]);
+            let mean = u + trace[l];
             // A floor on the width keeps the quotient finite; at 1e-6 u it changes nothing.
-            let half = (12.0 * q.max(0.0)).sqrt().max(1e-6 * mean + 1e-30);
+            // The width is taken in f32: its rounding moves the box by 1e-7 of its size,
+            // and f64 square roots cost several times more.
+            let half = (((12.0 * q.max(0.0)) as f32).sqrt() as f64).max(1e-6 * mean + 1e-30);
             lo[l] = (mean - half).max(0.0);
             hi[l] = mean + half;
         }
+        int.eval_lanes(&lo, &mut glo);
+        int.eval_lanes(&hi, &mut ghi);
+        let k: [[f64; LANES]; 3] = std::array::from_fn(|ch| lanes(&far.k[ch], j0));
         for l in 0..LANES {
-            let (glo, ghi) = (int.eval(lo[l]), int.eval(hi[l]));
-            let inv = 1.0 / (hi[l] - lo[l]);
-            for c in 0..3 {
-                acc[l][c] += far.k[c][j0 + l] * (ghi[c] - glo[c]) * inv;
+            let inv = (1.0 / (hi[l] - lo[l]) as f32) as f64;
+            for ch in 0..3 {
+                acc[ch][l] += k[ch][l] * (ghi[ch][l] - glo[ch][l]) * inv;
             }
         }
     }
-    let mut sum = [0f64; 3];
-    for a in &acc {
-        for c in 0..3 {
-            sum[c] += a[c];
-        }
-    }
-    sum
+    std::array::from_fn(|c| acc[c].iter().sum())
 }
 
 /// The far-field sum for the receivers `rec[first..first + out.len()]`, which share the
 /// lists `near` and `far`.
 struct FarJob<'a> {
-    near: &'a Points,
+    points: &'a Points,
+    near: &'a [u32],
     far: &'a FarPoints,
     rec: &'a Receivers,
-    table: &'a ProfileTable,
+    table: &'a NearTable,
     int: &'a Integral,
     first: usize,
     out: &'a mut [[f64; 3]],
@@ -727,10 +845,9 @@ impl Kernel for FarJob<'_> {
         for (b, out) in self.out.iter_mut().enumerate() {
             let i = self.first + b;
             let (rx, ry, rz) = (self.rec.x[i], self.rec.y[i], self.rec.z[i]);
-            let mut tr = TableRender::new(self.table);
-            sweep_points(self.near, rx, ry, rz, &mut tr);
+            let total = near_sum(self.table, self.points, self.near, rx, ry, rz);
             let far = far_sum(self.int, self.far, [rx as f64, ry as f64, rz as f64]);
-            let (ft, total) = (self.rec.ft_over_pi[i], tr.total());
+            let ft = self.rec.ft_over_pi[i];
             for c in 0..3 {
                 out[c] = ft * (total[c] + far[c]);
             }
@@ -750,35 +867,43 @@ fn forward_far(
     table: &ProfileTable,
     size: (usize, usize),
     max_u: f64,
-    theta: f64,
+    open: Opening,
 ) -> Vec<[f64; 3]> {
     let pyramid = Pyramid::new(src, size.0, size.1);
     let int = Integral::new(table, max_u);
+    let near_table = NearTable::new(table);
     let top = pyramid.levels.len() - 1;
-    let per_block: Vec<Vec<[f64; 3]>> = blocks
-        .par_windows(2)
-        .map(|b| {
-            let (first, end) = (b[0], b[1]);
+    let mut out = vec![[0.0; 3]; rec.len()];
+    let mut jobs = Vec::with_capacity(blocks.len().saturating_sub(1));
+    let mut rest = out.as_mut_slice();
+    for b in blocks.windows(2) {
+        let (mine, tail) = rest.split_at_mut(b[1] - b[0]);
+        jobs.push((b[0], mine));
+        rest = tail;
+    }
+    // Each worker reuses its two lists from block to block.
+    jobs.into_par_iter().for_each_init(
+        || (Vec::new(), FarPoints::default()),
+        |(near, far), (first, out)| {
             let mut lo = [f64::INFINITY; 3];
             let mut hi = [f64::NEG_INFINITY; 3];
-            for i in first..end {
+            for i in first..first + out.len() {
                 for (d, v) in [rec.x[i], rec.y[i], rec.z[i]].into_iter().enumerate() {
                     lo[d] = lo[d].min(v as f64);
                     hi[d] = hi[d].max(v as f64);
                 }
             }
-            let (mut near, mut far) = (Points::default(), FarPoints::default());
+            near.clear();
+            far.clear();
             for side in 0..2 {
-                pyramid.gather(top, side, 0, lo, hi, theta, &mut near, &mut far);
+                pyramid.gather(top, side, 0, lo, hi, open, near, far);
             }
-            near.pad();
             far.pad();
-            let mut out = vec![[0.0; 3]; end - first];
-            dispatch(&mut FarJob { near: &near, far: &far, rec, table, int: &int, first, out: &mut out });
-            out
-        })
-        .collect();
-    per_block.concat()
+            let points = &pyramid.chunks;
+            dispatch(&mut FarJob { points, near, far, rec, table: &near_table, int: &int, first, out });
+        },
+    );
+    out
 }
 
 /// Object pixels grouped by square blocks of [`RECEIVER_BLOCK`] pixels (blocks row-major,
@@ -894,11 +1019,11 @@ pub(crate) fn render_image_with(
             (rec, l)
         }
         Accuracy::Fast => {
-            let theta = fast_theta(profile);
+            let open = fast_opening(profile);
             let (pixels, blocks) = block_order(&surface.mask);
             let rec = Receivers::new(surface, irradiance, pixels);
             let size = (surface.width(), surface.height());
-            let l = forward_far(&src, &rec, &blocks, &table, size, max_u, theta);
+            let l = forward_far(&src, &rec, &blocks, &table, size, max_u, open);
             (rec, l)
         }
     };
@@ -931,7 +1056,7 @@ impl Node for Render {
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -1202,7 +1327,7 @@ mod tests {
         let mut worst = (0f64, String::new());
         for (name, profile, irr) in &cases {
             let err = far_field_error(&s, irr, profile, 13);
-            println!("{name:32} relative RMS {err:.2e} (theta {})", fast_theta(profile));
+            println!("{name:32} relative RMS {err:.2e} ({:?})", fast_opening(profile));
             if err > worst.0 {
                 worst = (err, name.clone());
             }
