@@ -580,14 +580,14 @@ fn near_terms<const N: usize>(table: &NearTable, pts: &Points, chunks: &[u32], r
         }
         // SAFETY: every index is clamped to the table's rows.
         let at = |v: &Vec<f32>, l: usize| unsafe { *v.get_unchecked(idx[l]) };
-        for c in 0..3 {
+        for (c, acc) in acc.iter_mut().enumerate() {
             let k = lanes64(&pts.k[c], j0);
             for l in 0..LANES {
                 let mut v = at(&table.coef[N - 1][c], l);
                 for q in (0..N - 1).rev() {
                     v = v * t[l] + at(&table.coef[q][c], l);
                 }
-                acc[c][l] += v as f64 * k[l];
+                acc[l] += v as f64 * k[l];
             }
         }
     }
@@ -760,7 +760,7 @@ impl Integral {
                 t[l] = d[l] * at(&self.inv_width, l);
             }
         }
-        for c in 0..3 {
+        for (c, out) in out.iter_mut().enumerate() {
             for l in 0..LANES {
                 let mut poly = at(&self.p[N - 1][c], l);
                 for k in (0..N - 1).rev() {
@@ -768,7 +768,7 @@ impl Integral {
                 }
                 let inside = at(&self.base[c], l) + d[l] * poly;
                 let beyond = self.int_top[c] + self.g_top[c] * (u[l] - self.u_top);
-                out[c][l] = if u[l] > self.u_top { beyond } else { inside };
+                out[l] = if u[l] > self.u_top { beyond } else { inside };
             }
         }
     }
