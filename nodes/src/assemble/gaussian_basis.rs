@@ -1,10 +1,9 @@
 //! `gaussian_basis`: m zero-mean gaussians exp(-r^2 / (2 s_h^2)) with s_h geometric from
 //! R/100 to R (inspired by [dLE07]), evaluated at every pair.
 
-use bssrdf_api::node::Outputs;
-use bssrdf_api::{Basis, BasisKind, Node, NodeError, ParamSpec, Params, PortSpec, RunContext};
+use bssrdf_api::{Basis, BasisKind, Node};
 
-use super::system::{self, LaneBasis};
+use super::system::{assembly_node_methods, LaneBasis};
 use crate::pairs::LANES;
 
 pub struct GaussianBasis;
@@ -103,33 +102,13 @@ impl Node for GaussianBasis {
         1
     }
 
-    fn inputs(&self) -> Vec<PortSpec> {
-        system::inputs()
-    }
-
-    fn outputs(&self) -> Vec<PortSpec> {
-        system::outputs()
-    }
-
-    fn params(&self) -> Vec<ParamSpec> {
-        system::params()
-    }
-
-    fn check_params(&self, params: &Params) -> Result<(), NodeError> {
-        system::decode(params).map(|_| ())
-    }
-
-    fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-        system::run(ctx, BasisKind::Gaussian, GaussianLanes::new)
-    }
+    assembly_node_methods!(BasisKind::Gaussian, GaussianLanes::new);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::assemble::system::assemble;
-    use crate::assemble::system::tests::{assert_rows_match, brute_rows, small_problem};
-    use crate::pairs::{Receivers, Sources};
+    use crate::assemble::system::tests::assert_rows_match_brute;
 
     #[test]
     fn exp_neg_matches_std_to_a_few_ulps() {
@@ -165,22 +144,6 @@ mod tests {
 
     #[test]
     fn rows_match_eval_all_pair_by_pair() {
-        let (s, irr, receivers) = small_problem(22);
-        let src = Sources::new(&s, &irr);
-        let rec = Receivers::new(&s, &irr, receivers.clone());
-        for (m, radius) in [(7, 3.3), (12, 40.0)] {
-            let basis = Basis { kind: BasisKind::Gaussian, count: m, radius };
-            let lanes = GaussianLanes::new(&basis);
-            let same = brute_rows(&s, &irr, &receivers, &basis, true);
-            for projection in [false, true] {
-                let out = assemble(&s, &src, &rec, basis, projection, &lanes);
-                assert_eq!(out.projection.is_some(), projection);
-                assert_rows_match(&out.rows, &same, m, 1e-12);
-            }
-            if radius > 20.0 {
-                let exact = brute_rows(&s, &irr, &receivers, &basis, false);
-                assert_rows_match(&assemble(&s, &src, &rec, basis, false, &lanes).rows, &exact, m, 2e-5);
-            }
-        }
+        assert_rows_match_brute(BasisKind::Gaussian, 22, &[(7, 3.3), (12, 40.0)], GaussianLanes::new, 1e-12, 2e-5);
     }
 }

@@ -1,10 +1,9 @@
 //! `hermite_basis`: Hermite polynomials H_h(t), t = 2r/R - 1, on [0, R], evaluated at every
 //! pair by the physicists' recurrence.
 
-use bssrdf_api::node::Outputs;
-use bssrdf_api::{Basis, BasisKind, Node, NodeError, ParamSpec, Params, PortSpec, RunContext};
+use bssrdf_api::{Basis, BasisKind, Node};
 
-use super::system::{self, LaneBasis};
+use super::system::{assembly_node_methods, LaneBasis};
 use crate::pairs::LANES;
 
 pub struct HermiteBasis;
@@ -67,65 +66,21 @@ impl Node for HermiteBasis {
         1
     }
 
-    fn inputs(&self) -> Vec<PortSpec> {
-        system::inputs()
-    }
-
-    fn outputs(&self) -> Vec<PortSpec> {
-        system::outputs()
-    }
-
-    fn params(&self) -> Vec<ParamSpec> {
-        system::params()
-    }
-
-    fn check_params(&self, params: &Params) -> Result<(), NodeError> {
-        system::decode(params).map(|_| ())
-    }
-
-    fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-        system::run(ctx, BasisKind::Hermite, HermiteLanes::new)
-    }
+    assembly_node_methods!(BasisKind::Hermite, HermiteLanes::new);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::assemble::system::assemble;
-    use crate::assemble::system::tests::{assert_rows_match, brute_rows, small_problem};
-    use crate::pairs::{Receivers, Sources};
+    use crate::assemble::system::tests::{assert_lanes_equal_eval_all, assert_rows_match_brute};
 
     #[test]
     fn lanes_equal_eval_all_bit_for_bit() {
-        for m in [1, 2, 3, 20] {
-            let basis = Basis { kind: BasisKind::Hermite, count: m, radius: 3.7 };
-            let r: [f64; LANES] = std::array::from_fn(|l| l as f64 * 3.7 / 15.0);
-            let mut out = vec![[0.0; LANES]; m];
-            HermiteLanes::new(&basis).eval(&r, &mut out);
-            let mut want = vec![0.0; m];
-            for l in 0..LANES {
-                basis.eval_all(r[l], &mut want);
-                for h in 0..m {
-                    assert_eq!(out[h][l], want[h], "m {m} h {h} r {}", r[l]);
-                }
-            }
-        }
+        assert_lanes_equal_eval_all(BasisKind::Hermite, HermiteLanes::new);
     }
 
     #[test]
     fn rows_match_eval_all_pair_by_pair() {
-        let (s, irr, receivers) = small_problem(22);
-        let src = Sources::new(&s, &irr);
-        let rec = Receivers::new(&s, &irr, receivers.clone());
-        for (m, radius) in [(6, 3.1), (10, 40.0)] {
-            let basis = Basis { kind: BasisKind::Hermite, count: m, radius };
-            let lanes = HermiteLanes::new(&basis);
-            let same = brute_rows(&s, &irr, &receivers, &basis, true);
-            assert_rows_match(&assemble(&s, &src, &rec, basis, true, &lanes).rows, &same, m, 1e-11);
-            if radius > 20.0 {
-                let exact = brute_rows(&s, &irr, &receivers, &basis, false);
-                assert_rows_match(&assemble(&s, &src, &rec, basis, false, &lanes).rows, &exact, m, 1e-5);
-            }
-        }
+        assert_rows_match_brute(BasisKind::Hermite, 22, &[(6, 3.1), (10, 40.0)], HermiteLanes::new, 1e-11, 1e-5);
     }
 }

@@ -1,10 +1,9 @@
 //! `piecewise_constant_basis`: the paper's basis (Section 3.1), m indicator functions of
 //! uniform bins over [0, R); assembly is a histogram of pair distances weighted by K.
 
-use bssrdf_api::node::Outputs;
-use bssrdf_api::{BasisKind, Node, NodeError, ParamSpec, Params, PortSpec, RunContext};
+use bssrdf_api::{BasisKind, Node};
 
-use super::system::{self, NoLanes};
+use super::system::{assembly_node_methods, NoLanes};
 
 pub struct PiecewiseConstantBasis;
 
@@ -27,25 +26,7 @@ impl Node for PiecewiseConstantBasis {
         1
     }
 
-    fn inputs(&self) -> Vec<PortSpec> {
-        system::inputs()
-    }
-
-    fn outputs(&self) -> Vec<PortSpec> {
-        system::outputs()
-    }
-
-    fn params(&self) -> Vec<ParamSpec> {
-        system::params()
-    }
-
-    fn check_params(&self, params: &Params) -> Result<(), NodeError> {
-        system::decode(params).map(|_| ())
-    }
-
-    fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-        system::run(ctx, BasisKind::PiecewiseConstant, |_| NoLanes)
-    }
+    assembly_node_methods!(BasisKind::PiecewiseConstant, |_| NoLanes);
 }
 
 #[cfg(test)]

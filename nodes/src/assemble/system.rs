@@ -101,6 +101,34 @@ pub(crate) fn outputs() -> Vec<PortSpec> {
     vec![PortSpec::output("system", ValueType::System, "A (n x m) and b (n) per channel, with the projection")]
 }
 
+/// The [`Node`](bssrdf_api::Node) methods every basis kind shares: its ports and
+/// parameters are the driver's, and it runs the driver with its kind and per-pair
+/// evaluator (a closure from the [`Basis`] to a [`LaneBasis`]). Used inside `impl Node`.
+macro_rules! assembly_node_methods {
+    ($kind:expr, $lanes:expr) => {
+        fn inputs(&self) -> Vec<bssrdf_api::PortSpec> {
+            $crate::assemble::system::inputs()
+        }
+
+        fn outputs(&self) -> Vec<bssrdf_api::PortSpec> {
+            $crate::assemble::system::outputs()
+        }
+
+        fn params(&self) -> Vec<bssrdf_api::ParamSpec> {
+            $crate::assemble::system::params()
+        }
+
+        fn check_params(&self, params: &bssrdf_api::Params) -> Result<(), bssrdf_api::NodeError> {
+            $crate::assemble::system::decode(params).map(|_| ())
+        }
+
+        fn run(&self, ctx: &bssrdf_api::RunContext) -> Result<bssrdf_api::node::Outputs, bssrdf_api::NodeError> {
+            $crate::assemble::system::run(ctx, $kind, $lanes)
+        }
+    };
+}
+pub(crate) use assembly_node_methods;
+
 /// Values of all m basis functions for LANES pair distances, sources in SIMD lanes.
 pub(crate) trait LaneBasis: Sync {
     /// `r` in the surface's unit, already clamped to [0, R]; `out[h][l]` = B_h(r[l]).
@@ -699,6 +727,54 @@ pub(crate) mod tests {
                     f[h],
                     b[h]
                 );
+            }
+        }
+    }
+
+    /// Per-lane values of `new(basis)` equal `Basis::eval_all` bit for bit, for several m.
+    pub fn assert_lanes_equal_eval_all<E: LaneBasis>(kind: BasisKind, new: impl Fn(&Basis) -> E) {
+        for m in [1, 2, 3, 20] {
+            let basis = Basis { kind, count: m, radius: 3.7 };
+            let r: [f64; LANES] = std::array::from_fn(|l| l as f64 * 3.7 / 15.0);
+            let mut out = vec![[0.0; LANES]; m];
+            new(&basis).eval(&r, &mut out);
+            let mut want = vec![0.0; m];
+            for l in 0..LANES {
+                basis.eval_all(r[l], &mut want);
+                for h in 0..m {
+                    assert_eq!(out[h][l], want[h], "m {m} h {h} r {}", r[l]);
+                }
+            }
+        }
+    }
+
+    /// Rows assembled with and without the projection match the brute-force rows on an
+    /// `n`-pixel bumpy patch, for each (m, R) of `cases`: to `tol_same` with the kernel's f32
+    /// distances, and, where R > 20 (no pair near the support's edge), to `tol_f64` with f64
+    /// distances.
+    pub fn assert_rows_match_brute<E: LaneBasis>(
+        kind: BasisKind,
+        n: usize,
+        cases: &[(usize, f64)],
+        new: impl Fn(&Basis) -> E,
+        tol_same: f64,
+        tol_f64: f64,
+    ) {
+        let (s, irr, receivers) = small_problem(n);
+        let src = Sources::new(&s, &irr);
+        let rec = Receivers::new(&s, &irr, receivers.clone());
+        for &(m, radius) in cases {
+            let basis = Basis { kind, count: m, radius };
+            let lanes = new(&basis);
+            let same = brute_rows(&s, &irr, &receivers, &basis, true);
+            let exact = (radius > 20.0).then(|| brute_rows(&s, &irr, &receivers, &basis, false));
+            for projection in [false, true] {
+                let out = assemble(&s, &src, &rec, basis, projection, &lanes);
+                assert_eq!(out.projection.is_some(), projection);
+                assert_rows_match(&out.rows, &same, m, tol_same);
+                if let Some(exact) = &exact {
+                    assert_rows_match(&out.rows, exact, m, tol_f64);
+                }
             }
         }
     }

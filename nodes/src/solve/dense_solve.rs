@@ -4,7 +4,7 @@
 //! or with non-negative weights by the Lawson–Hanson active-set method.
 
 use bssrdf_api::node::Outputs;
-use bssrdf_api::{LinearSystem, Node, NodeError, ParamSpec, Params, PortSpec, RunContext, ValueType};
+use bssrdf_api::{LinearSystem, Node, NodeError, ParamSpec, Params, PortSpec, RunContext};
 use faer::prelude::*;
 use faer::Mat;
 use serde::Deserialize;
@@ -256,18 +256,11 @@ impl Node for DenseSolve {
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
-        vec![PortSpec::input("system", ValueType::System, "The assembled system A x = b of every channel.")]
+        normal::inputs()
     }
 
     fn outputs(&self) -> Vec<PortSpec> {
-        vec![
-            PortSpec::output("profile", ValueType::Profile, "The raw basis expansion of Rd per channel."),
-            PortSpec::output(
-                "diagnostics",
-                ValueType::Record,
-                "Per channel: iterations, residuals, condition numbers, dropped columns.",
-            ),
-        ]
+        normal::outputs()
     }
 
     fn params(&self) -> Vec<ParamSpec> {

@@ -7,10 +7,27 @@
 //! solvers report the same quantities in the same format and can be swapped in a graph.
 
 use bssrdf_api::node::Outputs;
-use bssrdf_api::{ChannelProfile, LinearSystem, Matrix, NodeError, Profile, Record, Value};
+use bssrdf_api::{ChannelProfile, LinearSystem, Matrix, NodeError, PortSpec, Profile, Record, Value, ValueType};
 use faer::{Mat, Side};
 use rayon::prelude::*;
 use serde_json::{json, Map, Value as Json};
+
+/// The input port of every solver.
+pub(crate) fn inputs() -> Vec<PortSpec> {
+    vec![PortSpec::input("system", ValueType::System, "The assembled system A x = b of every channel.")]
+}
+
+/// The output ports of every solver.
+pub(crate) fn outputs() -> Vec<PortSpec> {
+    vec![
+        PortSpec::output("profile", ValueType::Profile, "The raw basis expansion of Rd per channel."),
+        PortSpec::output(
+            "diagnostics",
+            ValueType::Record,
+            "Per channel: iterations, residuals, condition numbers, dropped columns.",
+        ),
+    ]
+}
 
 /// The usual name of channel `index`: r, g, b; the index beyond three channels.
 pub(crate) fn channel_name(index: usize) -> String {

@@ -5,7 +5,7 @@
 //! Systems", Fig. 2.17.
 
 use bssrdf_api::node::Outputs;
-use bssrdf_api::{LinearSystem, Node, NodeError, ParamSpec, Params, PortSpec, RunContext, ValueType};
+use bssrdf_api::{LinearSystem, Node, NodeError, ParamSpec, Params, PortSpec, RunContext};
 use serde::Deserialize;
 use serde_json::json;
 
@@ -245,18 +245,11 @@ impl Node for QmrSolve {
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
-        vec![PortSpec::input("system", ValueType::System, "The assembled system A x = b of every channel.")]
+        normal::inputs()
     }
 
     fn outputs(&self) -> Vec<PortSpec> {
-        vec![
-            PortSpec::output("profile", ValueType::Profile, "The raw basis expansion of Rd per channel."),
-            PortSpec::output(
-                "diagnostics",
-                ValueType::Record,
-                "Per channel: iterations, residuals, condition numbers, dropped columns.",
-            ),
-        ]
+        normal::outputs()
     }
 
     fn params(&self) -> Vec<ParamSpec> {
