@@ -17,6 +17,7 @@ use bssrdf_api::{
     DistanceUnit, Files, Grid, Image, ImageValue, Irradiance, LightSet, Mask, MaskValue, Node, NodeError, OutputFile,
     ParamSpec, Params, PortSpec, Profile, Record, RunContext, Surface, Value, ValueType,
 };
+use rayon::prelude::*;
 use serde::Deserialize;
 use serde_json::Value as Json;
 
@@ -924,20 +925,25 @@ fn render_section(profile: &Profile, spec: &Spec) -> Result<String, NodeError> {
             ([d[0] / len, d[1] / len, d[2] / len], [1.0; 3])
         })
         .collect();
-    // renders[size][light], and how the profile was scaled per size.
-    let mut renders: Vec<Vec<Image>> = vec![];
+    // renders[size][light], and how the profile was scaled per size. All renders run at
+    // once: each has serial set-up (tables, tile pyramid) that the others then overlap.
+    let mut scenes = vec![];
     let mut placement = vec![];
     for &d in &spec.sphere_mm {
         let sphere = sphere_surface(n, d);
         let (p, how) = profile_for_sphere(profile, &sphere, spec.mm_per_unit)?;
         placement.push(how);
-        renders.push(
-            lights
-                .iter()
-                .map(|l| render_image(&sphere, &compute(&sphere, std::slice::from_ref(l), spec.eta), &p))
-                .collect(),
-        );
+        scenes.push((sphere, p));
     }
+    let renders: Vec<Vec<Image>> = scenes
+        .par_iter()
+        .map(|(sphere, p)| {
+            lights
+                .par_iter()
+                .map(|l| render_image(sphere, &compute(sphere, std::slice::from_ref(l), spec.eta), p))
+                .collect()
+        })
+        .collect();
     // One exposure per light over all sizes: the back-lit sphere is far darker than the
     // front-lit one, but whether a small sphere glows more than a large one should show.
     let scales: Vec<f64> =
