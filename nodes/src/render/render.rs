@@ -419,15 +419,21 @@ impl Pyramid {
         for side in 0..2 {
             for t in 0..w1 * h1 {
                 let pixels = &levels[0].1[side];
-                let kids: Vec<usize> = child_indices(t % w1, t / w1, width, height).collect();
+                let kids = || child_indices(t % w1, t / w1, width, height).map(|i| &pixels[i]);
                 // Empty slots repeat a real position (distances stay inside the table) with
                 // zero weight.
-                let filler = kids.iter().find(|&&i| pixels[i].w > 0.0).map_or([0.0; 3], |&i| pixels[i].c);
-                for slot in 0..LANES {
-                    match kids.get(slot).map(|&i| &pixels[i]).filter(|px| px.w > 0.0) {
-                        Some(px) => chunks.push(px.c, px.k),
-                        None => chunks.push(filler, [0.0; 4]),
+                let filler = kids().find(|px| px.w > 0.0).map_or([0.0; 3], |px| px.c);
+                let mut filled = 0;
+                for px in kids() {
+                    if px.w > 0.0 {
+                        chunks.push(px.c, px.k);
+                    } else {
+                        chunks.push(filler, [0.0; 4]);
                     }
+                    filled += 1;
+                }
+                for _ in filled..LANES {
+                    chunks.push(filler, [0.0; 4]);
                 }
             }
         }
