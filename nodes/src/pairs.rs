@@ -429,14 +429,14 @@ impl Binner {
 /// histogram so that nearby scatters into one bin do not wait on each other.
 pub struct WeightScatter<'a> {
     pub binner: Binner,
-    /// `WEIGHT_COPIES * bins` entries: copy l % 4 takes the front pair of lane l, copy
-    /// 4 + l % 4 its back pair.
+    /// `WEIGHT_COPIES * bins` entries: copy l % 8 takes the front pair of lane l, copy
+    /// 8 + l % 8 its back pair.
     pub hist: &'a mut [WeightBin],
     pub bins: usize,
 }
 
 /// Copies of the histogram used by [`WeightScatter`].
-pub const WEIGHT_COPIES: usize = 8;
+pub const WEIGHT_COPIES: usize = 16;
 
 impl Consumer for WeightScatter<'_> {
     #[inline(always)]
@@ -449,7 +449,7 @@ impl Consumer for WeightScatter<'_> {
         let mut off_b = [0u32; LANES];
         for l in 0..LANES {
             let (uf, ub) = (c.uf[l], c.ub[l]);
-            let (copy_f, copy_b) = (((l % 4) * self.bins) as u32, ((4 + l % 4) * self.bins) as u32);
+            let (copy_f, copy_b) = (((l % 8) * self.bins) as u32, ((8 + l % 8) * self.bins) as u32);
             off_f[l] = (self.binner.index(uf, uf.sqrt()) as u32 + copy_f) * STRIDE;
             off_b[l] = (self.binner.index(ub, ub.sqrt()) as u32 + copy_b) * STRIDE;
         }

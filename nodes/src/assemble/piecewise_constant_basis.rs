@@ -23,7 +23,7 @@ impl Node for PiecewiseConstantBasis {
     }
 
     fn version(&self) -> u32 {
-        1
+        2
     }
 
     assembly_node_methods!(BasisKind::PiecewiseConstant, |_| NoLanes);
