@@ -540,6 +540,13 @@ impl ProfileTable {
         let t = self.binner.local_t(u);
         eval_row(&self.coef[i.min(self.coef.len() - 1)], t)
     }
+
+    /// How many leading coefficients of the cubics are not zero in every row and channel:
+    /// 1 for a piecewise-constant profile, whose evaluators may then skip the others.
+    pub fn terms(&self) -> usize {
+        let nonzero = |k: usize| self.coef.iter().any(|row| row.0[4 * k..4 * k + 3].iter().any(|&x| x != 0.0));
+        (1..=4).rev().find(|&n| nonzero(n - 1)).unwrap_or(1)
+    }
 }
 
 #[inline(always)]

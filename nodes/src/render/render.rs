@@ -539,6 +539,12 @@ impl Points {
     }
 }
 
+/// The LANES values of `v` from `j0`: lists are padded to whole chunks.
+#[inline(always)]
+fn chunk<T: Copy>(v: &[T], j0: usize) -> [T; LANES] {
+    v[j0..j0 + LANES].try_into().expect("padded to whole chunks")
+}
+
 /// The [`ProfileTable`] stored coefficient by coefficient, for [`near_sum`]'s gathers.
 struct NearTable {
     binner: Binner,
@@ -552,8 +558,7 @@ impl NearTable {
     fn new(table: &ProfileTable) -> NearTable {
         let coef: [[Vec<f32>; 3]; 4] =
             std::array::from_fn(|k| std::array::from_fn(|c| table.coef.iter().map(|row| row.0[4 * k + c]).collect()));
-        let terms = (1..=4).rev().find(|&n| coef[n - 1].iter().any(|v| v.iter().any(|&x| x != 0.0))).unwrap_or(1);
-        NearTable { binner: table.binner, coef, terms }
+        NearTable { binner: table.binner, coef, terms: table.terms() }
     }
 }
 
@@ -571,12 +576,10 @@ fn near_sum(table: &NearTable, pts: &Points, chunks: &[u32], rx: f32, ry: f32, r
 fn near_terms<const N: usize>(table: &NearTable, pts: &Points, chunks: &[u32], rx: f32, ry: f32, rz: f32) -> [f64; 3] {
     let binner = &table.binner;
     let last = table.coef[0][0].len() - 1;
-    let lanes32 = |v: &[f32], j0: usize| -> [f32; LANES] { v[j0..j0 + LANES].try_into().expect("padded to chunks") };
-    let lanes64 = |v: &[f64], j0: usize| -> [f64; LANES] { v[j0..j0 + LANES].try_into().expect("padded to chunks") };
     let mut acc = [[0f64; LANES]; 3];
-    for &chunk in chunks {
-        let j0 = chunk as usize * LANES;
-        let (x, y, z) = (lanes32(&pts.x, j0), lanes32(&pts.y, j0), lanes32(&pts.z, j0));
+    for &index in chunks {
+        let j0 = index as usize * LANES;
+        let (x, y, z) = (chunk(&pts.x, j0), chunk(&pts.y, j0), chunk(&pts.z, j0));
         let mut idx = [0usize; LANES];
         let mut t = [0f32; LANES];
         for l in 0..LANES {
@@ -587,7 +590,7 @@ fn near_terms<const N: usize>(table: &NearTable, pts: &Points, chunks: &[u32], r
         // SAFETY: every index is clamped to the table's rows.
         let at = |v: &Vec<f32>, l: usize| unsafe { *v.get_unchecked(idx[l]) };
         for (c, acc) in acc.iter_mut().enumerate() {
-            let k = lanes64(&pts.k[c], j0);
+            let k = chunk(&pts.k[c], j0);
             for l in 0..LANES {
                 let mut v = at(&table.coef[N - 1][c], l);
                 for q in (0..N - 1).rev() {
@@ -714,10 +717,11 @@ impl Integral {
                 *acc += at_hi - at_lo;
             }
         }
-        me.terms = (1..=4).rev().find(|&n| me.p[n - 1].iter().any(|v| v.iter().any(|&x| x != 0.0))).unwrap_or(1);
+        me.terms = table.terms();
         let g = table.eval(max_u as f32);
         me.g_top = std::array::from_fn(|c| g[c] as f64);
-        me.int_top = std::array::from_fn(|c| me.base[c][me.bin(max_u)] + me.quartic(me.bin(max_u), c, max_u));
+        let top = me.bin(max_u);
+        me.int_top = std::array::from_fn(|c| me.base[c][top] + me.quartic(top, c, max_u));
         me
     }
 
@@ -797,11 +801,10 @@ fn far_sum(int: &Integral, far: &FarPoints, r: [f64; 3]) -> [f64; 3] {
     let n = far.len();
     debug_assert!(n.is_multiple_of(LANES) && far.c.iter().chain(&far.k).chain(&far.m).all(|v| v.len() == n));
     let (mut glo, mut ghi) = ([[0f64; LANES]; 3], [[0f64; LANES]; 3]);
-    let lanes = |v: &[f64], j0: usize| -> [f64; LANES] { v[j0..j0 + LANES].try_into().expect("padded to chunks") };
     for j0 in (0..n).step_by(LANES) {
-        let c: [[f64; LANES]; 3] = std::array::from_fn(|d| lanes(&far.c[d], j0));
-        let m: [[f64; LANES]; 6] = std::array::from_fn(|e| lanes(&far.m[e], j0));
-        let trace = lanes(&far.trace, j0);
+        let c: [[f64; LANES]; 3] = std::array::from_fn(|d| chunk(&far.c[d], j0));
+        let m: [[f64; LANES]; 6] = std::array::from_fn(|e| chunk(&far.m[e], j0));
+        let trace = chunk(&far.trace, j0);
         let mut lo = [0f64; LANES];
         let mut hi = [0f64; LANES];
         for l in 0..LANES {
@@ -821,7 +824,7 @@ fn far_sum(int: &Integral, far: &FarPoints, r: [f64; 3]) -> [f64; 3] {
         }
         int.eval_lanes(&lo, &mut glo);
         int.eval_lanes(&hi, &mut ghi);
-        let k: [[f64; LANES]; 3] = std::array::from_fn(|ch| lanes(&far.k[ch], j0));
+        let k: [[f64; LANES]; 3] = std::array::from_fn(|ch| chunk(&far.k[ch], j0));
         for l in 0..LANES {
             let inv = (1.0 / (hi[l] - lo[l]) as f32) as f64;
             for ch in 0..3 {
