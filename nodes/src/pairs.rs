@@ -32,16 +32,6 @@ pub const LANES: usize = 16;
 /// silhouette pixels seen edge-on keep a finite weight.
 pub const MIN_COS_VIEW: f64 = 0.05;
 
-/// A 64-byte histogram bin: K for three channels (and a pad), then K r.
-#[derive(Clone, Copy, Debug, Default)]
-#[repr(C, align(64))]
-pub struct MomentBin(pub [f64; 8]);
-
-/// A 32-byte histogram bin: K for three channels and a pad.
-#[derive(Clone, Copy, Debug, Default)]
-#[repr(C, align(32))]
-pub struct WeightBin(pub [f64; 4]);
-
 /// Every object pixel as a source of light: positions and weights, SoA, padded.
 pub struct Sources {
     /// Number of real sources; arrays are padded to a multiple of [`LANES`].
@@ -216,6 +206,12 @@ pub struct Chunk<'a> {
 /// What a sweep does with each chunk of pairs.
 pub trait Consumer {
     fn chunk(&mut self, chunk: &Chunk);
+}
+
+/// Consumes nothing: the other half of a pair of consumers when only one is wanted.
+impl Consumer for () {
+    #[inline(always)]
+    fn chunk(&mut self, _: &Chunk) {}
 }
 
 impl<A: Consumer, B: Consumer> Consumer for (A, B) {
@@ -425,95 +421,197 @@ impl Binner {
     }
 }
 
-/// Scatter K of every pair into `hist[bin]` (front and back), in interleaved copies of the
-/// histogram so that nearby scatters into one bin do not wait on each other.
-pub struct WeightScatter<'a> {
+/// The source weights K_j,c over a basis of their own channels: K_j,c = sum_p
+/// coef[c][p] K_j,basis[p], the basis holding as few channels as reproduce all three to
+/// [`WEIGHT_BASIS_TOL`]. One light, or lights of one colour, give one basis channel, so a
+/// histogram kernel adds one weight per pair instead of three.
+pub struct WeightBasis {
+    /// The channels whose weights span all three.
+    pub channels: Vec<usize>,
+    /// coef[c][p]: channel c as a combination of basis channel p.
+    pub coef: [[f64; 3]; 3],
+    /// f32 weights of basis channel p, front and back, in the sources' order and padding.
+    pub front: Vec<Vec<f32>>,
+    pub back: Vec<Vec<f32>>,
+}
+
+/// Largest relative norm of the part of a channel's weights that its basis leaves out
+/// (about twenty f32 roundings, far below the f32 accumulation of the histograms).
+pub const WEIGHT_BASIS_TOL: f64 = 1e-6;
+
+impl WeightBasis {
+    pub fn new(src: &Sources) -> WeightBasis {
+        // Gram matrix of the channels over all front and back weights.
+        let mut g = [[0f64; 3]; 3];
+        for k in src.kf.iter().chain(&src.kb) {
+            for a in 0..3 {
+                for b in 0..3 {
+                    g[a][b] += k[a] * k[b];
+                }
+            }
+        }
+        // Greedy pivoting: add the channel least explained by the basis so far, while one
+        // is left out by more than the tolerance (relative squared norm of the residual).
+        let mut channels: Vec<usize> = vec![];
+        loop {
+            let worst = (0..3)
+                .filter(|c| !channels.contains(c) && g[*c][*c] > 0.0)
+                .map(|c| (c, residual(&g, &channels, c) / g[c][c]))
+                .max_by(|a, b| a.1.total_cmp(&b.1));
+            match worst {
+                Some((c, r)) if r > WEIGHT_BASIS_TOL * WEIGHT_BASIS_TOL => channels.push(c),
+                _ => break,
+            }
+        }
+        if channels.is_empty() {
+            // No light reaches the object: one all-zero channel keeps the kernels uniform.
+            channels.push(0);
+        }
+        let mut coef = [[0f64; 3]; 3];
+        for c in 0..3 {
+            if let Some(p) = channels.iter().position(|&b| b == c) {
+                coef[c][p] = 1.0;
+            } else if g[c][c] > 0.0 {
+                let beta = solve_gram(&g, &channels, c);
+                coef[c][..channels.len()].copy_from_slice(&beta[..channels.len()]);
+            }
+        }
+        let soa = |k: &[[f64; 4]], c: usize| k.iter().map(|v| v[c] as f32).collect::<Vec<f32>>();
+        WeightBasis {
+            front: channels.iter().map(|&c| soa(&src.kf, c)).collect(),
+            back: channels.iter().map(|&c| soa(&src.kb, c)).collect(),
+            coef,
+            channels,
+        }
+    }
+
+    pub fn rank(&self) -> usize {
+        self.channels.len()
+    }
+
+    /// Per-channel sums from the sums over the basis channels.
+    #[inline]
+    pub fn expand(&self, basis_sums: &[f64]) -> [f64; 3] {
+        std::array::from_fn(|c| (0..self.rank()).map(|p| self.coef[c][p] * basis_sums[p]).sum())
+    }
+}
+
+/// Coefficients of channel c's least-squares fit by `basis` (normal equations, at most 3x3).
+fn solve_gram(g: &[[f64; 3]; 3], basis: &[usize], c: usize) -> [f64; 3] {
+    let n = basis.len();
+    let mut a = [[0f64; 4]; 3];
+    for (i, &p) in basis.iter().enumerate() {
+        for (j, &q) in basis.iter().enumerate() {
+            a[i][j] = g[p][q];
+        }
+        a[i][3] = g[p][c];
+    }
+    // Gaussian elimination; the basis channels are independent by construction.
+    for col in 0..n {
+        let pivot = (col..n).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs())).unwrap_or(col);
+        a.swap(col, pivot);
+        for row in 0..n {
+            if row != col && a[col][col] != 0.0 {
+                let f = a[row][col] / a[col][col];
+                let pivot_row = a[col];
+                for (x, p) in a[row].iter_mut().zip(pivot_row).skip(col) {
+                    *x -= f * p;
+                }
+            }
+        }
+    }
+    std::array::from_fn(|i| if i < n && a[i][i] != 0.0 { a[i][3] / a[i][i] } else { 0.0 })
+}
+
+/// Squared norm of channel c's weights left after the least-squares fit by `basis`.
+fn residual(g: &[[f64; 3]; 3], basis: &[usize], c: usize) -> f64 {
+    if basis.is_empty() {
+        return g[c][c];
+    }
+    let beta = solve_gram(g, basis, c);
+    let fitted: f64 = basis.iter().enumerate().map(|(i, &p)| beta[i] * g[p][c]).sum();
+    (g[c][c] - fitted).max(0.0)
+}
+
+/// Interleaved copies of the histogram of [`MomentScatter`]: lane l of every chunk adds to
+/// copy l % HIST_COPIES, so the pairs of one chunk never wait on each other's additions.
+pub const HIST_COPIES: usize = 16;
+
+/// Scatter K and K r (r in pixel units) of every pair, front and back, into a histogram
+/// over the bins of a [`Binner`], in f32, for the R channels of a [`WeightBasis`].
+///
+/// The histogram is `HIST_COPIES * bins` slots of S floats (S = 2 R rounded up to a
+/// power of two, so one slot is one vector load and store): slot (copy, bin) holds
+/// K_p, K_p r for p < R. Each copy of a bin sums a few hundred positive terms at most, so
+/// f32 keeps about six digits; [`MomentScatter::bin_sums`] adds the copies in f64.
+pub struct MomentScatter<'a, const R: usize, const S: usize> {
     pub binner: Binner,
-    /// `WEIGHT_COPIES * bins` entries: copy l % 8 takes the front pair of lane l, copy
-    /// 8 + l % 8 its back pair.
-    pub hist: &'a mut [WeightBin],
+    pub weights: &'a WeightBasis,
+    pub hist: &'a mut [f32],
     pub bins: usize,
 }
 
-/// Copies of the histogram used by [`WeightScatter`].
-pub const WEIGHT_COPIES: usize = 16;
+impl<const R: usize, const S: usize> MomentScatter<'_, R, S> {
+    /// Length of the histogram for `bins` bins.
+    pub fn len(bins: usize) -> usize {
+        HIST_COPIES * bins * S
+    }
 
-impl Consumer for WeightScatter<'_> {
-    #[inline(always)]
-    fn chunk(&mut self, c: &Chunk) {
-        const STRIDE: u32 = std::mem::size_of::<WeightBin>() as u32;
-        // Byte offsets, computed in vector registers and then read back one by one from
-        // memory (the barrier stops the compiler from extracting lanes with shuffles, which
-        // cost more than a load).
-        let mut off_f = [0u32; LANES];
-        let mut off_b = [0u32; LANES];
-        for l in 0..LANES {
-            let (uf, ub) = (c.uf[l], c.ub[l]);
-            let (copy_f, copy_b) = (((l % 8) * self.bins) as u32, ((8 + l % 8) * self.bins) as u32);
-            off_f[l] = (self.binner.index(uf, uf.sqrt()) as u32 + copy_f) * STRIDE;
-            off_b[l] = (self.binner.index(ub, ub.sqrt()) as u32 + copy_b) * STRIDE;
-        }
-        let (off_f, off_b) = std::hint::black_box((&off_f, &off_b));
-        debug_assert!(self.hist.len() >= WEIGHT_COPIES * self.bins);
-        let base = self.hist.as_mut_ptr().cast::<u8>();
-        for l in 0..LANES {
-            // SAFETY: Binner::index < bins, and the copy offset keeps it below
-            // WEIGHT_COPIES * bins, the histogram's length.
-            let h = unsafe { &mut *base.add(off_f[l] as usize).cast::<WeightBin>() };
-            // Whole-bin loads and stores through locals, so the adds become one vector op.
-            let (k, mut v) = (c.kf[l], h.0);
-            for e in 0..4 {
-                v[e] += k[e];
+    /// Per bin, the sums over copies of K_p and K_p r per basis channel p, in f64:
+    /// `out[bin * S + 2 p]` and `out[bin * S + 2 p + 1]`.
+    pub fn bin_sums(&self, out: &mut Vec<f64>) {
+        let n = self.bins * S;
+        out.clear();
+        out.resize(n, 0.0);
+        for copy in self.hist.chunks_exact(n).take(HIST_COPIES) {
+            for (o, &h) in out.iter_mut().zip(copy) {
+                *o += h as f64;
             }
-            h.0 = v;
-            let h = unsafe { &mut *base.add(off_b[l] as usize).cast::<WeightBin>() };
-            let (k, mut v) = (c.kb[l], h.0);
-            for e in 0..4 {
-                v[e] += k[e];
-            }
-            h.0 = v;
         }
     }
 }
 
-/// Scatter K and K r (r in pixel units) of every pair into `hist[bin]`.
-pub struct MomentScatter<'a> {
-    pub binner: Binner,
-    pub hist: &'a mut [MomentBin],
-}
-
-impl Consumer for MomentScatter<'_> {
+impl<const R: usize, const S: usize> Consumer for MomentScatter<'_, R, S> {
     #[inline(always)]
     fn chunk(&mut self, c: &Chunk) {
-        let mut idf = [0i32; LANES];
-        let mut idb = [0i32; LANES];
-        let mut rf = [0f64; LANES];
-        let mut rb = [0f64; LANES];
-        for l in 0..LANES {
-            let (uf, ub) = (c.uf[l], c.ub[l]);
-            let (sf, sb) = (uf.sqrt(), ub.sqrt());
-            idf[l] = self.binner.index(uf, sf);
-            idb[l] = self.binner.index(ub, sb);
-            rf[l] = sf as f64;
-            rb[l] = sb as f64;
-        }
-        debug_assert!(self.hist.len() >= self.binner.bins());
-        for l in 0..LANES {
-            // SAFETY: Binner::index is below bins(), the histogram's length.
-            let h = unsafe { self.hist.get_unchecked_mut(idf[l] as usize) };
-            let (k, r, mut v) = (c.kf[l], rf[l], h.0);
-            for e in 0..4 {
-                v[e] += k[e];
-                v[e + 4] += k[e] * r;
+        debug_assert!(S >= 2 * R && self.weights.rank() == R);
+        debug_assert!(self.hist.len() >= Self::len(self.bins));
+        let base = self.hist.as_mut_ptr();
+        for (u, w) in [(c.uf, &self.weights.front), (c.ub, &self.weights.back)] {
+            // Slot offsets and slot contents, computed in vector registers and then read
+            // back one by one from memory (the barrier stops the compiler from extracting
+            // lanes with shuffles, which cost more than a load).
+            let src: [&[f32; LANES]; R] =
+                std::array::from_fn(|p| w[p][c.j0..c.j0 + LANES].try_into().expect("full chunk"));
+            let mut off = [0u32; LANES];
+            let mut k = [[0f32; LANES]; R];
+            let mut kr = [[0f32; LANES]; R];
+            for l in 0..LANES {
+                let r = u[l].sqrt();
+                let copy = (l % HIST_COPIES * self.bins) as u32;
+                off[l] = (self.binner.index(u[l], r) as u32 + copy) * S as u32;
+                for p in 0..R {
+                    k[p][l] = src[p][l];
+                    kr[p][l] = src[p][l] * r;
+                }
             }
-            h.0 = v;
-            let h = unsafe { self.hist.get_unchecked_mut(idb[l] as usize) };
-            let (k, r, mut v) = (c.kb[l], rb[l], h.0);
-            for e in 0..4 {
-                v[e] += k[e];
-                v[e + 4] += k[e] * r;
+            let (off, k, kr) = std::hint::black_box((&off, &k, &kr));
+            for l in 0..LANES {
+                // SAFETY: Binner::index < bins, and the copy offset keeps the slot below
+                // HIST_COPIES * bins, the histogram's length in slots.
+                let slot = unsafe { &mut *base.add(off[l] as usize).cast::<[f32; S]>() };
+                // Whole-slot loads and stores through locals, so the adds become one vector op.
+                let mut add = [0f32; S];
+                for p in 0..R {
+                    add[2 * p] = k[p][l];
+                    add[2 * p + 1] = kr[p][l];
+                }
+                let mut v = *slot;
+                for e in 0..S {
+                    v[e] += add[e];
+                }
+                *slot = v;
             }
-            h.0 = v;
         }
     }
 }
@@ -859,6 +957,7 @@ pub(crate) mod testing {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bssrdf_api::{Light, LightSet};
 
     #[test]
     fn quanta_follow_the_octaves_of_u_and_coarse_bins_split_them() {
@@ -898,6 +997,46 @@ mod tests {
             let (lo, hi) = b.quantum_range(q);
             let expect = (u as f64 - lo) / (hi - lo);
             assert!((b.local_t(u) as f64 - expect).abs() < 1e-6, "u {u}: {} vs {expect}", b.local_t(u));
+        }
+    }
+
+    /// A distant light: direction towards it, RGB intensity.
+    type TestLight = ([f64; 3], [f64; 3]);
+
+    /// Sources on a bumpy patch lit by `lights`.
+    fn lit(lights: &[TestLight]) -> Sources {
+        let s = testing::bumpy(20, 0.3);
+        let set =
+            LightSet { lights: lights.iter().map(|&(direction, intensity)| Light { direction, intensity }).collect() };
+        let dirs = crate::assemble::irradiance_maps::light_directions(&set, "lights").unwrap();
+        Sources::new(&s, &crate::assemble::irradiance_maps::compute(&s, &dirs, 1.3))
+    }
+
+    #[test]
+    fn the_weight_basis_has_one_channel_per_independent_light_colour() {
+        let (front, side, back) = ([0.3, 0.2, 0.93], [0.9, 0.0, 0.44], [-0.2, 0.5, -0.84]);
+        let cases: [(&[TestLight], usize); 5] = [
+            (&[(front, [1.0, 0.8, 0.6])], 1),
+            (&[(front, [0.5, 0.5, 0.5]), (side, [2.0, 2.0, 2.0])], 1),
+            (&[(front, [1.0, 0.0, 0.0]), (side, [0.0, 1.0, 1.0])], 2),
+            (&[(front, [1.0, 0.2, 0.0]), (side, [0.0, 1.0, 0.3]), (back, [0.2, 0.0, 1.0])], 3),
+            (&[(front, [0.0, 0.0, 0.0])], 1),
+        ];
+        for (lights, rank) in cases {
+            let src = lit(lights);
+            let basis = WeightBasis::new(&src);
+            assert_eq!(basis.rank(), rank, "{lights:?}");
+            // Every channel of every weight is reproduced from the basis channels.
+            for (j, (kf, kb)) in src.kf.iter().zip(&src.kb).enumerate() {
+                let f: Vec<f64> = basis.front.iter().map(|w| w[j] as f64).collect();
+                let b: Vec<f64> = basis.back.iter().map(|w| w[j] as f64).collect();
+                let (ef, eb) = (basis.expand(&f), basis.expand(&b));
+                for c in 0..3 {
+                    let scale = kf.iter().chain(kb).fold(1e-30f64, |m, v| m.max(v.abs()));
+                    assert!((ef[c] - kf[c]).abs() <= 1e-6 * scale, "{lights:?} source {j} channel {c}");
+                    assert!((eb[c] - kb[c]).abs() <= 1e-6 * scale, "{lights:?} source {j} channel {c}");
+                }
+            }
         }
     }
 

@@ -23,7 +23,7 @@ impl Node for PiecewiseConstantBasis {
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     assembly_node_methods!(BasisKind::PiecewiseConstant, |_| NoLanes);
@@ -33,7 +33,7 @@ impl Node for PiecewiseConstantBasis {
 mod tests {
     use super::*;
     use crate::assemble::irradiance_maps;
-    use crate::assemble::system::tests::{brute_rows, small_problem};
+    use crate::assemble::system::tests::{brute_rows, small_problem, F32_SUMS};
     use crate::assemble::system::{assemble, Assembled};
     use crate::optics::material;
     use crate::pairs::testing::{int, key_light, num, params, run, sphere};
@@ -57,12 +57,13 @@ mod tests {
         let k_max = src.kf.iter().chain(&src.kb).flat_map(|k| k.iter().copied()).fold(0.0, f64::max) / 3.0;
         for projection in [false, true] {
             let fast = rows(&s, &irr, &receivers, basis, projection).rows;
-            // A pair exactly on a bin edge may fall either side with f32 distances: allow a few
-            // entries to differ by one pair's weight, none by more.
+            // The histogram adds in f32: entries agree to a few parts in 10^7. A pair exactly on
+            // a bin edge may fall either side with f32 distances: allow a few entries to differ
+            // by one pair's weight, none by more.
             let mut moved = 0;
             for (f, b) in fast.iter().zip(&same) {
                 let d = (f - b).abs();
-                if d > 1e-12 * b.abs().max(1e-9) {
+                if d > F32_SUMS * b.abs().max(1e-9) {
                     moved += 1;
                     assert!(d <= 1.01 * k_max, "{f} vs {b}");
                 }
@@ -72,6 +73,33 @@ mod tests {
             for (f, b) in fast.chunks(17).zip(exact.chunks(17)) {
                 let (sf, sb): (f64, f64) = (f.iter().sum(), b.iter().sum());
                 assert!((sf - sb).abs() <= 1e-5 * sb + 1.01 * k_max, "{sf} vs {sb}");
+            }
+        }
+    }
+
+    #[test]
+    fn rows_of_coloured_lights_match_the_brute_force_sums() {
+        // Two and three lights of different colours need two and three weight channels.
+        let s = crate::pairs::testing::bumpy(22, 0.31);
+        let receivers: Vec<u32> = (0..s.mask.len()).filter(|&p| s.mask.data[p]).map(|p| p as u32).collect();
+        let light = |direction, intensity| bssrdf_api::Light { direction, intensity };
+        let sets = [
+            vec![light([0.3, 0.2, 0.93], [1.0, 0.1, 0.0]), light([0.9, 0.0, 0.44], [0.0, 0.4, 1.0])],
+            vec![
+                light([0.3, 0.2, 0.93], [1.0, 0.2, 0.0]),
+                light([0.9, 0.0, 0.44], [0.0, 1.0, 0.3]),
+                light([-0.2, 0.5, -0.84], [0.2, 0.0, 1.0]),
+            ],
+        ];
+        for (set, rank) in sets.into_iter().zip([2, 3]) {
+            let dirs = irradiance_maps::light_directions(&bssrdf_api::LightSet { lights: set }, "lights").unwrap();
+            let irr = irradiance_maps::compute(&s, &dirs, 1.3);
+            assert_eq!(crate::pairs::WeightBasis::new(&Sources::new(&s, &irr)).rank(), rank);
+            let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 11, radius: 40.0 };
+            let exact = brute_rows(&s, &irr, &receivers, &basis, true);
+            for projection in [false, true] {
+                let fast = rows(&s, &irr, &receivers, basis, projection).rows;
+                crate::assemble::system::tests::assert_rows_match(&fast, &exact, 11, F32_SUMS);
             }
         }
     }
@@ -119,7 +147,7 @@ mod tests {
         for h in 0..20 {
             let want: f64 = (0..receivers.len()).map(|i| out.rows[i * 60 + h] * totals[i]).sum();
             let got: f64 = proj[0].weight.row(h).iter().sum();
-            assert!((got - want).abs() <= 1e-9 * want.abs(), "h {h}: {got} vs {want}");
+            assert!((got - want).abs() <= F32_SUMS * want.abs(), "h {h}: {got} vs {want}");
         }
     }
 

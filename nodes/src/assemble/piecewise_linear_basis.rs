@@ -22,7 +22,7 @@ impl Node for PiecewiseLinearBasis {
     }
 
     fn version(&self) -> u32 {
-        1
+        2
     }
 
     assembly_node_methods!(BasisKind::PiecewiseLinear, |_| NoLanes);
@@ -31,11 +31,11 @@ impl Node for PiecewiseLinearBasis {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::assemble::system::tests::assert_rows_match_brute;
+    use crate::assemble::system::tests::{assert_rows_match_brute, F32_SUMS};
 
     #[test]
     fn rows_match_eval_all_pair_by_pair() {
         let cases = [(9, 4.1), (1, 3.0), (2, 30.0), (25, 30.0)];
-        assert_rows_match_brute(BasisKind::PiecewiseLinear, 24, &cases, |_| NoLanes, 1e-9, 2e-5);
+        assert_rows_match_brute(BasisKind::PiecewiseLinear, 24, &cases, |_| NoLanes, F32_SUMS, 2e-5);
     }
 }

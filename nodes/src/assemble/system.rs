@@ -3,13 +3,15 @@
 //!
 //! Row i of channel c is a_ih = Ft_i/pi * sum_j (K_j B_h(r_ij) + Kb_j B_h(rb_ij)) (Eq. 7).
 //! How the pair sum is formed depends on the basis:
-//! - piecewise constant, no projection: a scatter of K into the m bins ([`WeightScatter`]);
-//! - piecewise constant with projection, and piecewise linear: a scatter of K and K r into
-//!   bins that refine both the basis cells and, with projection, fine log-spaced distance
-//!   bins ([`MomentScatter`]). Rows follow exactly: a bin lies in one cell, where a hat
-//!   function is linear in r, so sum K B_h = alpha S0 + beta S1;
+//! - piecewise constant and piecewise linear: a histogram of K and K r over bins that
+//!   refine the basis cells and, with projection, fine log-spaced distance bins
+//!   ([`MomentScatter`]). Rows follow exactly: a bin lies in one cell, where an indicator is
+//!   constant and a hat function linear in r, so sum K B_h = alpha S0 + beta S1;
 //! - gaussian, Hermite and Legendre: every function evaluated at every pair, sources in
-//!   SIMD lanes ([`LaneBasis`]), plus the moment scatter when a projection is wanted.
+//!   SIMD lanes ([`LaneBasis`]), plus the histogram when a projection is wanted.
+//!
+//! The histogram adds the weights of the channels of a [`WeightBasis`] (one for a single
+//! light) in f32 and expands them to RGB per bin in f64.
 //!
 //! The projection uses the per-receiver fine histogram (S0 = sum K, S1 = sum K r per bin)
 //! in the same pass: weight[h][k] += a_ih Ft_i/pi S0_ik and the centroid numerator with
@@ -25,7 +27,7 @@ use serde::Deserialize;
 
 use crate::pairs::{
     check_irradiance, check_surface, dispatch, mask_width_px, sweep, BinInfo, Binner, Chunk, Consumer, Kernel,
-    MomentBin, MomentScatter, Receivers, Sources, WeightBin, WeightScatter, LANES, WEIGHT_COPIES,
+    MomentScatter, Receivers, Sources, WeightBasis, LANES,
 };
 
 /// Largest number of basis functions accepted.
@@ -145,11 +147,9 @@ impl LaneBasis for NoLanes {
 /// How the pairs of one receiver are reduced.
 #[derive(Clone, Copy)]
 enum Plan {
-    /// Piecewise constant without projection.
-    Weights,
-    /// Moment histogram: piecewise constant with projection, piecewise linear.
+    /// Rows from the moment histogram: piecewise constant and piecewise linear.
     Moments,
-    /// Per-pair evaluation, with a moment histogram if projecting.
+    /// Per-pair evaluation, with the moment histogram if projecting.
     Lanes,
 }
 
@@ -272,8 +272,11 @@ impl ProjAcc {
 
 /// Scratch of one worker, reused across blocks.
 struct Worker {
-    weights: Vec<WeightBin>,
-    moments: Vec<MomentBin>,
+    /// The f32 histogram of [`MomentScatter`], its copies summed in f64, and per bin
+    /// `[S0 r, g, b, S1 r, g, b]` (surface-unit-free: r in pixels).
+    hist: Vec<f32>,
+    sums: Vec<f64>,
+    moments: Vec<[f64; 6]>,
     vals: Vec<[f64; LANES]>,
     acc: Vec<[[f64; LANES]; 3]>,
     /// Ft/pi S0 and Ft/pi S1 (surface unit) of the block's receivers: `[b][c][k]`.
@@ -288,6 +291,7 @@ struct Setup<'a, E: LaneBasis> {
     basis: Basis,
     ps: f64,
     src: &'a Sources,
+    weights: &'a WeightBasis,
     rec: &'a Receivers,
     binner: Binner,
     info: Vec<Option<BinInfo>>,
@@ -338,7 +342,7 @@ impl<E: LaneBasis> Consumer for LaneRows<'_, E> {
     }
 }
 
-struct BlockJob<'a, 'b, E: LaneBasis> {
+struct BlockJob<'a, 'b, E: LaneBasis, const R: usize, const S: usize> {
     setup: &'a Setup<'a, E>,
     worker: &'b mut Worker,
     /// Receivers first..first + rows.len() / (3 m); rows laid out `[i][c][h]`.
@@ -346,97 +350,105 @@ struct BlockJob<'a, 'b, E: LaneBasis> {
     rows: &'b mut [f64],
 }
 
-impl<E: LaneBasis> Kernel for BlockJob<'_, '_, E> {
+impl<E: LaneBasis, const R: usize, const S: usize> BlockJob<'_, '_, E, R, S> {
+    /// Sweep receiver (rx, ry, rz) through the moment histogram, plus `also`, and leave the
+    /// per-bin RGB moments in the worker.
+    #[inline(always)]
+    fn moments<C: Consumer>(&mut self, rx: f32, ry: f32, rz: f32, also: C) {
+        let s = self.setup;
+        let bins = s.binner.bins();
+        let w = &mut *self.worker;
+        w.hist.iter_mut().for_each(|x| *x = 0.0);
+        let sc = MomentScatter::<R, S> { binner: s.binner, weights: s.weights, hist: &mut w.hist, bins };
+        let mut both = (also, sc);
+        sweep(s.src, rx, ry, rz, &mut both);
+        both.1.bin_sums(&mut w.sums);
+        for (k, out) in w.moments.iter_mut().enumerate().take(bins) {
+            let slot = &w.sums[k * S..][..S];
+            let k0: [f64; R] = std::array::from_fn(|p| slot[2 * p]);
+            let k1: [f64; R] = std::array::from_fn(|p| slot[2 * p + 1]);
+            let (c0, c1) = (s.weights.expand(&k0), s.weights.expand(&k1));
+            *out = [c0[0], c0[1], c0[2], c1[0], c1[1], c1[2]];
+        }
+    }
+}
+
+impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E, R, S> {
     #[inline(always)]
     fn run(&mut self) {
         let s = self.setup;
         let m = s.basis.count;
         let bins = s.binner.bins();
-        let w = &mut *self.worker;
         let count = self.rows.len() / (3 * m);
         for b in 0..count {
             let i = self.first + b;
             let (rx, ry, rz) = (s.rec.x[i], s.rec.y[i], s.rec.z[i]);
             let ft = s.rec.ft_over_pi[i];
-            let row = &mut self.rows[b * 3 * m..(b + 1) * 3 * m];
-            let mut moments = false;
+            let row = std::mem::take(&mut self.rows);
+            let this = &mut row[b * 3 * m..(b + 1) * 3 * m];
             match s.plan {
-                Plan::Weights => {
-                    w.weights.iter_mut().for_each(|x| *x = WeightBin::default());
-                    let mut sc = WeightScatter { binner: s.binner, hist: &mut w.weights, bins };
-                    sweep(s.src, rx, ry, rz, &mut sc);
-                    for k in 0..bins {
-                        let h = s.info[k].map_or(usize::MAX, |bi| bi.coarse);
-                        if h < m {
-                            for copy in 0..WEIGHT_COPIES {
-                                let v = w.weights[copy * bins + k].0;
-                                for c in 0..3 {
-                                    row[c * m + h] += v[c];
-                                }
-                            }
-                        }
-                    }
-                }
                 Plan::Moments => {
-                    w.moments.iter_mut().for_each(|x| *x = MomentBin::default());
-                    let mut sc = MomentScatter { binner: s.binner, hist: &mut w.moments };
-                    sweep(s.src, rx, ry, rz, &mut sc);
-                    moments = true;
-                    hist_rows(&s.basis, s.ps, &s.info, &w.moments, row);
+                    self.moments(rx, ry, rz, ());
+                    hist_rows(&s.basis, s.ps, &s.info, &self.worker.moments, this);
                 }
                 Plan::Lanes => {
+                    let w = &mut *self.worker;
                     w.acc.iter_mut().for_each(|a| *a = [[0.0; LANES]; 3]);
-                    let mut lr = LaneRows {
+                    let (mut vals, mut acc) = (std::mem::take(&mut w.vals), std::mem::take(&mut w.acc));
+                    let lr = LaneRows {
                         lanes: s.lanes,
                         src: s.src,
                         ps: s.ps,
                         radius: s.basis.radius,
-                        vals: &mut w.vals,
-                        acc: &mut w.acc,
+                        vals: &mut vals,
+                        acc: &mut acc,
                     };
                     if s.projection {
-                        w.moments.iter_mut().for_each(|x| *x = MomentBin::default());
-                        let mut both = (lr, MomentScatter { binner: s.binner, hist: &mut w.moments });
-                        sweep(s.src, rx, ry, rz, &mut both);
-                        moments = true;
+                        self.moments(rx, ry, rz, lr);
                     } else {
+                        let mut lr = lr;
                         sweep(s.src, rx, ry, rz, &mut lr);
                     }
-                    for (h, a) in w.acc.iter().enumerate() {
+                    for (h, a) in acc.iter().enumerate() {
                         for c in 0..3 {
-                            row[c * m + h] = a[c].iter().sum();
+                            this[c * m + h] = a[c].iter().sum();
                         }
                     }
+                    self.worker.vals = vals;
+                    self.worker.acc = acc;
                 }
             }
-            row.iter_mut().for_each(|v| *v *= ft);
-            if s.projection && moments {
+            this.iter_mut().for_each(|v| *v *= ft);
+            self.rows = row;
+            if s.projection {
+                let w = &mut *self.worker;
                 let s0 = &mut w.s0[b * 3 * bins..(b + 1) * 3 * bins];
                 let s1 = &mut w.s1[b * 3 * bins..(b + 1) * 3 * bins];
                 for (k, bin) in w.moments.iter().enumerate().take(bins) {
                     for c in 0..3 {
-                        s0[c * bins + k] = ft * bin.0[c];
-                        s1[c * bins + k] = ft * s.ps * bin.0[4 + c];
+                        s0[c * bins + k] = ft * bin[c];
+                        s1[c * bins + k] = ft * s.ps * bin[3 + c];
                     }
                 }
             }
         }
+        let w = &mut *self.worker;
         if let Some(proj) = w.proj.as_mut() {
             project_block(proj, &w.s0, &w.s1, self.rows, count, m, bins);
         }
     }
 }
 
-/// Rows from a moment histogram: sum K B_h over the pairs of each bin, exactly.
-fn hist_rows(basis: &Basis, ps: f64, info: &[Option<BinInfo>], hist: &[MomentBin], row: &mut [f64]) {
+/// Rows from per-bin RGB moments: sum K B_h over the pairs of each bin, exactly.
+fn hist_rows(basis: &Basis, ps: f64, info: &[Option<BinInfo>], moments: &[[f64; 6]], row: &mut [f64]) {
     let m = basis.count;
     match basis.kind {
         BasisKind::PiecewiseConstant => {
-            for (bin, bi) in hist.iter().zip(info) {
+            for (bin, bi) in moments.iter().zip(info) {
                 if let Some(bi) = bi {
                     if bi.coarse < m {
                         for c in 0..3 {
-                            row[c * m + bi.coarse] += bin.0[c];
+                            row[c * m + bi.coarse] += bin[c];
                         }
                     }
                 }
@@ -444,14 +456,14 @@ fn hist_rows(basis: &Basis, ps: f64, info: &[Option<BinInfo>], hist: &[MomentBin
         }
         BasisKind::PiecewiseLinear => {
             let r_px = basis.radius / ps;
-            for (bin, bi) in hist.iter().zip(info) {
+            for (bin, bi) in moments.iter().zip(info) {
                 let Some(bi) = bi else { continue };
                 let cell = bi.coarse;
                 if cell >= m {
                     continue;
                 }
                 for c in 0..3 {
-                    let (s0, s1) = (bin.0[c], bin.0[4 + c]);
+                    let (s0, s1) = (bin[c], bin[3 + c]);
                     if m == 1 {
                         row[c] += s0 - s1 / r_px;
                         continue;
@@ -529,26 +541,33 @@ pub(crate) fn assemble<E: LaneBasis>(
     projection: bool,
     lanes: &E,
 ) -> Assembled {
-    let m = basis.count;
-    let ps = surface.pixel_size;
     let plan = match basis.kind {
-        BasisKind::PiecewiseConstant if !projection => Plan::Weights,
         BasisKind::PiecewiseConstant | BasisKind::PiecewiseLinear => Plan::Moments,
         _ => Plan::Lanes,
     };
     let max_u = src.max_distance_px().powi(2);
-    let binner = match plan {
-        Plan::Weights => moment_binner(&basis, ps, false, max_u),
-        _ => moment_binner(&basis, ps, projection, max_u),
-    };
+    let ps = surface.pixel_size;
+    let binner = moment_binner(&basis, ps, projection, max_u);
     let info = binner.bin_info();
-    let bins = binner.bins();
-    let setup = Setup { plan, basis, ps, src, rec, binner, info, projection, lanes };
-    let n = rec.len();
+    let weights = WeightBasis::new(src);
+    let setup = Setup { plan, basis, ps, src, weights: &weights, rec, binner, info, projection, lanes };
+    match weights.rank() {
+        0 | 1 => assemble_with::<E, 1, 2>(&setup),
+        2 => assemble_with::<E, 2, 4>(&setup),
+        _ => assemble_with::<E, 3, 8>(&setup),
+    }
+}
+
+/// [`assemble`] for a weight basis of R channels, histogram slots of S floats.
+fn assemble_with<E: LaneBasis, const R: usize, const S: usize>(setup: &Setup<E>) -> Assembled {
+    let (m, bins, n) = (setup.basis.count, setup.binner.bins(), setup.rec.len());
+    let (plan, projection) = (setup.plan, setup.projection);
+    let histogram = matches!(plan, Plan::Moments) || projection;
     let mut rows = vec![0.0; n * 3 * m];
     let new_worker = || Worker {
-        weights: if matches!(plan, Plan::Weights) { vec![WeightBin::default(); WEIGHT_COPIES * bins] } else { vec![] },
-        moments: if matches!(plan, Plan::Weights) { vec![] } else { vec![MomentBin::default(); bins] },
+        hist: if histogram { vec![0.0; MomentScatter::<R, S>::len(bins)] } else { vec![] },
+        sums: vec![],
+        moments: if histogram { vec![[0.0; 6]; bins] } else { vec![] },
         vals: if matches!(plan, Plan::Lanes) { vec![[0.0; LANES]; m] } else { vec![] },
         acc: if matches!(plan, Plan::Lanes) { vec![[[0.0; LANES]; 3]; m] } else { vec![] },
         s0: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
@@ -567,14 +586,14 @@ pub(crate) fn assemble<E: LaneBasis>(
             let mut worker = new_worker();
             for (b, out) in out.chunks_mut(row_len).enumerate() {
                 let first = (segment * blocks_per_segment + b) * BLOCK;
-                let mut job = BlockJob { setup: &setup, worker: &mut worker, first, rows: out };
+                let mut job = BlockJob::<E, R, S> { setup, worker: &mut worker, first, rows: out };
                 dispatch(&mut job);
             }
             worker.proj
         })
         .collect();
     let acc = partials.into_iter().flatten().reduce(ProjAcc::add);
-    let projection = acc.map(|acc| finish_projection(&acc, &setup.info, m, bins, ps));
+    let projection = acc.map(|acc| finish_projection(&acc, &setup.info, m, bins, setup.ps));
     Assembled { rows, projection }
 }
 
@@ -656,6 +675,9 @@ pub(crate) mod tests {
     use super::*;
     use crate::assemble::irradiance_maps;
     use crate::pairs::testing::key_light;
+
+    /// Relative agreement of histogram sums (added in f32) with f64 references.
+    pub const F32_SUMS: f64 = 2e-6;
 
     /// Rows by brute force in f64 with `Basis::eval_all`, for a small surface.
     pub fn brute_rows(
