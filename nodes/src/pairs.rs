@@ -13,8 +13,11 @@
 //!   last source. Histogram kernels get them in a fixed pseudo-random order, so that
 //!   consecutive scatters rarely hit the same bin (which would serialise on store
 //!   forwarding); table kernels get them row-major, so consecutive pairs share table rows.
-//! - Per-source weights K_j,c = E_j,c dA_j (front) and Kb_j,c (back) and all accumulators
-//!   are f64.
+//! - Per-source weights K_j,c = E_j,c dA_j (front) and Kb_j,c (back) are f64; the render
+//!   and per-pair basis kernels accumulate in f64. The histogram kernel ([`MomentScatter`])
+//!   adds f32 weights of the few channels that span all three ([`WeightBasis`]: one for a
+//!   single light) into many small f32 partial sums, added in f64 per receiver: about six
+//!   correct digits, and one memory update per pair instead of three.
 //! - [`Binner`] maps a squared distance to a histogram bin with integer and float ops only
 //!   (no branches, no table): a log-spaced "quantum" read off the f32 exponent and mantissa
 //!   bits, plus a uniform coarse bin floor(r * scale), so every bin lies inside one quantum
