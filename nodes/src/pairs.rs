@@ -209,6 +209,10 @@ pub struct Chunk<'a> {
 /// What a sweep does with each chunk of pairs.
 pub trait Consumer {
     fn chunk(&mut self, chunk: &Chunk);
+
+    /// Called once after the last chunk of a sweep.
+    #[inline(always)]
+    fn finish(&mut self) {}
 }
 
 /// Consumes nothing: the other half of a pair of consumers when only one is wanted.
@@ -222,6 +226,12 @@ impl<A: Consumer, B: Consumer> Consumer for (A, B) {
     fn chunk(&mut self, chunk: &Chunk) {
         self.0.chunk(chunk);
         self.1.chunk(chunk);
+    }
+
+    #[inline(always)]
+    fn finish(&mut self) {
+        self.0.finish();
+        self.1.finish();
     }
 }
 
@@ -258,6 +268,7 @@ pub fn sweep<C: Consumer>(src: &Sources, rx: f32, ry: f32, rz: f32, consumer: &m
         };
         consumer.chunk(&chunk);
     }
+    consumer.finish();
 }
 
 /// Maps a squared pair distance u (pixel units) to a bin: `q(u) + c(u)` where q is a
@@ -547,22 +558,47 @@ pub const HIST_COPIES: usize = 16;
 /// power of two, so one slot is one vector load and store): slot (copy, bin) holds
 /// K_p, K_p r for p < R. Each copy of a bin sums a few hundred positive terms at most, so
 /// f32 keeps about six digits; [`MomentScatter::bin_sums`] adds the copies in f64.
+///
+/// A chunk's slot offsets and contents are computed in vector registers and staged in
+/// memory; the scalar additions read them one chunk later, when the vector stores have
+/// long reached the cache instead of waiting on store forwarding.
 pub struct MomentScatter<'a, const R: usize, const S: usize> {
-    pub binner: Binner,
-    pub weights: &'a WeightBasis,
-    pub hist: &'a mut [f32],
-    pub bins: usize,
+    binner: Binner,
+    weights: &'a WeightBasis,
+    hist: &'a mut [f32],
+    bins: usize,
+    staged: [Staged<R>; 2],
+    /// Index of the staged chunk not yet added, if any.
+    pending: Option<usize>,
 }
 
-impl<const R: usize, const S: usize> MomentScatter<'_, R, S> {
+/// Slot offsets and contents of one chunk, front then back.
+#[derive(Clone, Copy)]
+struct Staged<const R: usize> {
+    off: [[u32; LANES]; 2],
+    k: [[[f32; LANES]; R]; 2],
+    kr: [[[f32; LANES]; R]; 2],
+}
+
+impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
+    /// A scatter into `hist` (of [`MomentScatter::len`]`(binner.bins())` floats, zeroed by
+    /// the caller) over the channels of `weights`, which must have rank R.
+    pub fn new(binner: Binner, weights: &'a WeightBasis, hist: &'a mut [f32]) -> Self {
+        let bins = binner.bins();
+        assert!(S >= 2 * R && weights.rank() == R && hist.len() >= Self::len(bins));
+        let empty = Staged { off: [[0; LANES]; 2], k: [[[0.0; LANES]; R]; 2], kr: [[[0.0; LANES]; R]; 2] };
+        MomentScatter { binner, weights, hist, bins, staged: [empty; 2], pending: None }
+    }
+
     /// Length of the histogram for `bins` bins.
     pub fn len(bins: usize) -> usize {
         HIST_COPIES * bins * S
     }
 
     /// Per bin, the sums over copies of K_p and K_p r per basis channel p, in f64:
-    /// `out[bin * S + 2 p]` and `out[bin * S + 2 p + 1]`.
+    /// `out[bin * S + 2 p]` and `out[bin * S + 2 p + 1]`. Only after the sweep's `finish`.
     pub fn bin_sums(&self, out: &mut Vec<f64>) {
+        debug_assert!(self.pending.is_none());
         let n = self.bins * S;
         out.clear();
         out.resize(n, 0.0);
@@ -572,42 +608,41 @@ impl<const R: usize, const S: usize> MomentScatter<'_, R, S> {
             }
         }
     }
-}
 
-impl<const R: usize, const S: usize> Consumer for MomentScatter<'_, R, S> {
     #[inline(always)]
-    fn chunk(&mut self, c: &Chunk) {
-        debug_assert!(S >= 2 * R && self.weights.rank() == R);
-        debug_assert!(self.hist.len() >= Self::len(self.bins));
-        let base = self.hist.as_mut_ptr();
-        for (u, w) in [(c.uf, &self.weights.front), (c.ub, &self.weights.back)] {
-            // Slot offsets and slot contents, computed in vector registers and then read
-            // back one by one from memory (the barrier stops the compiler from extracting
-            // lanes with shuffles, which cost more than a load).
+    fn stage(&mut self, c: &Chunk, into: usize) {
+        let st = &mut self.staged[into];
+        for (side, (u, w)) in [(c.uf, &self.weights.front), (c.ub, &self.weights.back)].into_iter().enumerate() {
             let src: [&[f32; LANES]; R] =
                 std::array::from_fn(|p| w[p][c.j0..c.j0 + LANES].try_into().expect("full chunk"));
-            let mut off = [0u32; LANES];
-            let mut k = [[0f32; LANES]; R];
-            let mut kr = [[0f32; LANES]; R];
             for l in 0..LANES {
                 let r = u[l].sqrt();
                 let copy = (l % HIST_COPIES * self.bins) as u32;
-                off[l] = (self.binner.index(u[l], r) as u32 + copy) * S as u32;
+                st.off[side][l] = (self.binner.index(u[l], r) as u32 + copy) * S as u32;
                 for p in 0..R {
-                    k[p][l] = src[p][l];
-                    kr[p][l] = src[p][l] * r;
+                    st.k[side][p][l] = src[p][l];
+                    st.kr[side][p][l] = src[p][l] * r;
                 }
             }
-            let (off, k, kr) = std::hint::black_box((&off, &k, &kr));
+        }
+    }
+
+    #[inline(always)]
+    fn add(&mut self, from: usize) {
+        let base = self.hist.as_mut_ptr();
+        // The barrier keeps the compiler from extracting lanes from registers with
+        // shuffles, which cost more than loads.
+        let st = std::hint::black_box(&self.staged[from]);
+        for side in 0..2 {
             for l in 0..LANES {
                 // SAFETY: Binner::index < bins, and the copy offset keeps the slot below
-                // HIST_COPIES * bins, the histogram's length in slots.
-                let slot = unsafe { &mut *base.add(off[l] as usize).cast::<[f32; S]>() };
+                // HIST_COPIES * bins, the histogram's length in slots (checked in `new`).
+                let slot = unsafe { &mut *base.add(st.off[side][l] as usize).cast::<[f32; S]>() };
                 // Whole-slot loads and stores through locals, so the adds become one vector op.
                 let mut add = [0f32; S];
                 for p in 0..R {
-                    add[2 * p] = k[p][l];
-                    add[2 * p + 1] = kr[p][l];
+                    add[2 * p] = st.k[side][p][l];
+                    add[2 * p + 1] = st.kr[side][p][l];
                 }
                 let mut v = *slot;
                 for e in 0..S {
@@ -615,6 +650,28 @@ impl<const R: usize, const S: usize> Consumer for MomentScatter<'_, R, S> {
                 }
                 *slot = v;
             }
+        }
+    }
+}
+
+impl<const R: usize, const S: usize> Consumer for MomentScatter<'_, R, S> {
+    #[inline(always)]
+    fn chunk(&mut self, c: &Chunk) {
+        let next = match self.pending {
+            Some(p) => 1 - p,
+            None => 0,
+        };
+        self.stage(c, next);
+        if let Some(p) = self.pending {
+            self.add(p);
+        }
+        self.pending = Some(next);
+    }
+
+    #[inline(always)]
+    fn finish(&mut self) {
+        if let Some(p) = self.pending.take() {
+            self.add(p);
         }
     }
 }

@@ -359,7 +359,7 @@ impl<E: LaneBasis, const R: usize, const S: usize> BlockJob<'_, '_, E, R, S> {
         let bins = s.binner.bins();
         let w = &mut *self.worker;
         w.hist.iter_mut().for_each(|x| *x = 0.0);
-        let sc = MomentScatter::<R, S> { binner: s.binner, weights: s.weights, hist: &mut w.hist, bins };
+        let sc = MomentScatter::<R, S>::new(s.binner, s.weights, &mut w.hist);
         let mut both = (also, sc);
         sweep(s.src, rx, ry, rz, &mut both);
         both.1.bin_sums(&mut w.sums);
