@@ -248,11 +248,14 @@ struct ProjAcc {
     /// Sum over receivers of Ft/pi S0 and S1 per channel and bin, for a fallback centroid.
     t0: Vec<f64>,
     t1: Vec<f64>,
+    /// The channels whose products are formed ([`projected_channels`]).
+    chans: &'static [usize],
 }
 
 impl ProjAcc {
-    fn new(m: usize, bins: usize) -> ProjAcc {
+    fn new(m: usize, bins: usize, chans: &'static [usize]) -> ProjAcc {
         ProjAcc {
+            chans,
             w: vec![0.0; 3 * m * bins],
             c: vec![0.0; 3 * m * bins],
             t0: vec![0.0; 3 * bins],
@@ -482,7 +485,35 @@ fn hist_rows(basis: &Basis, ps: f64, info: &[Option<BinInfo>], moments: &[[f64; 
     }
 }
 
-/// Add a block's outer products to the projection: W[c][h][k] += a_ich S0'_ick.
+/// The channels whose projection is formed by products: with one weight channel, every
+/// channel's rows and moments are that channel's times coef, so its projection is coef^2
+/// times that channel's ([`scale_single_channel`]).
+fn projected_channels(weights: &WeightBasis) -> &'static [usize] {
+    match weights.channels.as_slice() {
+        [0] => &[0],
+        [1] => &[1],
+        [2] => &[2],
+        _ => &[0, 1, 2],
+    }
+}
+
+/// Fill the channels [`projected_channels`] left out from the one that was formed.
+fn scale_single_channel(acc: &mut ProjAcc, weights: &WeightBasis, m: usize, bins: usize) {
+    let [basis] = weights.channels.as_slice() else { return };
+    let n = m * bins;
+    for c in (0..3).filter(|c| c != basis) {
+        let f = weights.coef[c][0] * weights.coef[c][0];
+        for v in [&mut acc.w, &mut acc.c] {
+            let (from, to) = (basis * n, c * n);
+            for k in 0..n {
+                v[to + k] = f * v[from + k];
+            }
+        }
+    }
+}
+
+/// Add a block's outer products to the projection: W[c][h][k] += a_ich S0'_ick for the
+/// accumulator's channels (the sums over receivers for every channel).
 fn project_block(proj: &mut ProjAcc, s0: &[f64], s1: &[f64], rows: &[f64], count: usize, m: usize, bins: usize) {
     for b in 0..count {
         for c in 0..3 {
@@ -495,7 +526,7 @@ fn project_block(proj: &mut ProjAcc, s0: &[f64], s1: &[f64], rows: &[f64], count
             }
         }
     }
-    for c in 0..3 {
+    for &c in proj.chans {
         for h in 0..m {
             let wrow = &mut proj.w[(c * m + h) * bins..][..bins];
             let crow = &mut proj.c[(c * m + h) * bins..][..bins];
@@ -572,7 +603,7 @@ fn assemble_with<E: LaneBasis, const R: usize, const S: usize>(setup: &Setup<E>)
         acc: if matches!(plan, Plan::Lanes) { vec![[[0.0; LANES]; 3]; m] } else { vec![] },
         s0: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
         s1: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
-        proj: projection.then(|| ProjAcc::new(m, bins)),
+        proj: projection.then(|| ProjAcc::new(m, bins, projected_channels(setup.weights))),
     };
     // The projection sums over all receivers; partial sums over a fixed partition, added in
     // order, make it bit-for-bit the same whatever the thread count or scheduling.
@@ -592,7 +623,10 @@ fn assemble_with<E: LaneBasis, const R: usize, const S: usize>(setup: &Setup<E>)
             worker.proj
         })
         .collect();
-    let acc = partials.into_iter().flatten().reduce(ProjAcc::add);
+    let mut acc = partials.into_iter().flatten().reduce(ProjAcc::add);
+    if let Some(acc) = acc.as_mut() {
+        scale_single_channel(acc, setup.weights, m, bins);
+    }
     let projection = acc.map(|acc| finish_projection(&acc, &setup.info, m, bins, setup.ps));
     Assembled { rows, projection }
 }
