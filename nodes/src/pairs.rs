@@ -619,9 +619,9 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
                 let r = u[l].sqrt();
                 let copy = (l % HIST_COPIES * self.bins) as u32;
                 st.off[side][l] = (self.binner.index(u[l], r) as u32 + copy) * S as u32;
-                for p in 0..R {
-                    st.k[side][p][l] = src[p][l];
-                    st.kr[side][p][l] = src[p][l] * r;
+                for (p, k) in src.iter().enumerate() {
+                    st.k[side][p][l] = k[l];
+                    st.kr[side][p][l] = k[l] * r;
                 }
             }
         }
