@@ -4,17 +4,25 @@
 //! through the far-field approximation (the default) and the exact all-pairs sum
 //! (`exact: true`).
 //!
+//! `report_spheres`: the report's six sphere renders (10 and 40 mm spheres at 128 px under
+//! its three lights, the marble dipole) by six `render` runs, as the report made them
+//! before, and by `sphere_radiosity`, as it makes them now; and the whole `save_report`
+//! node with only a profile connected.
+//!
 //! `cargo bench -p bssrdf-nodes --bench render -- --warm-up-time 1 --measurement-time 5`
 
 mod common;
 
-use bssrdf_api::{Basis, BasisKind, ChannelProfile, DistanceUnit, HermiteCurve, Profile, Value};
+use bssrdf_api::{Basis, BasisKind, ChannelProfile, DistanceUnit, HermiteCurve, Light, LightSet, Profile, Value};
+use bssrdf_nodes::io::save_report::SaveReport;
 use bssrdf_nodes::render::analytic_surface::AnalyticSurface;
 use bssrdf_nodes::render::dipole_profile::DipoleProfile;
 use bssrdf_nodes::render::known_light::KnownLight;
 use bssrdf_nodes::render::render::Render;
+use bssrdf_nodes::render::sphere_radiosity::{degree, render_sphere, Transmission};
 use common::run;
 use criterion::{criterion_group, criterion_main, Criterion};
+use rayon::prelude::*;
 
 fn num(x: f64) -> ron::Value {
     ron::Value::Number(x.into())
@@ -73,6 +81,67 @@ fn bench(c: &mut Criterion) {
             group.bench_function(id, |b| b.iter(|| run(&Render, &[("exact", ron::Value::Bool(exact))], &inputs)));
         }
     }
+    group.finish();
+    report_spheres(c, dipole);
+}
+
+fn report_spheres(c: &mut Criterion, profile: &Value) {
+    let Value::Profile(p) = profile else { panic!("a profile") };
+    let lights: Vec<([f64; 3], [f64; 3])> = [[-0.35, 0.35, 0.868], [0.995, 0.0, 0.1], [0.3, 0.4, -0.866]]
+        .iter()
+        .map(|d: &[f64; 3]| {
+            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            (d.map(|v| v / n), [1.0; 3])
+        })
+        .collect();
+    let light_sets: Vec<Value> = lights
+        .iter()
+        .map(|(d, i)| Value::LightSet(LightSet { lights: vec![Light { direction: *d, intensity: *i }] }))
+        .collect();
+    // The report's spheres: the diameter spans 90% of 128 pixels.
+    let spheres: Vec<(Value, f64)> = [10.0, 40.0]
+        .iter()
+        .map(|&d: &f64| {
+            let params = [
+                ("shape", ron::Value::String("sphere".into())),
+                ("radii", ron::Value::Seq(vec![num(d / 2.0); 3])),
+                ("width", ron::Value::Number(128.into())),
+                ("height", ron::Value::Number(128.into())),
+                ("mm_per_pixel", num(d / (0.9 * 128.0))),
+            ];
+            (run(&AnalyticSurface, &params, &[])["surface"].clone(), d / 2.0)
+        })
+        .collect();
+    let Value::Surface(first) = &spheres[0].0 else { panic!("a surface") };
+    let l = degree(spheres[0].1, first.pixel_size);
+    let mut group = c.benchmark_group("report_spheres");
+    group.sample_size(10);
+    group.bench_function("render_x6", |b| {
+        b.iter(|| {
+            spheres
+                .par_iter()
+                .map(|(s, _)| {
+                    light_sets
+                        .par_iter()
+                        .map(|l| run(&Render, &[], &[("profile", profile), ("surface", s), ("lights", l)]))
+                        .collect::<Vec<_>>()
+                })
+                .collect::<Vec<_>>()
+        })
+    });
+    group.bench_function("sphere_radiosity_x6", |b| {
+        b.iter(|| {
+            let tr = Transmission::new(1.3, l).expect("eta is valid");
+            spheres
+                .par_iter()
+                .map(|(s, r)| {
+                    let Value::Surface(s) = s else { panic!("a surface") };
+                    render_sphere(s, *r, p, &lights, &tr).expect("the sphere renders")
+                })
+                .collect::<Vec<_>>()
+        })
+    });
+    group.bench_function("save_report_profile_only", |b| b.iter(|| run(&SaveReport, &[], &[("profile", profile)])));
     group.finish();
 }
 

@@ -24,12 +24,12 @@ use serde_json::Value as Json;
 use super::save_image::display_scale;
 use super::save_profile::{channel_name, rd_source, sample_channel, sample_support};
 use super::save_surface::{depth_gray, normal_rgb};
-use crate::assemble::irradiance_maps::{check_eta, compute, light_directions, DirectedLight};
+use crate::assemble::irradiance_maps::{check_eta, light_directions, DirectedLight};
 use crate::imageio;
 use crate::pairs::{check_surface, mask_width_px};
 use crate::plot;
-use crate::render::analytic_surface;
-use crate::render::render::{check_profile, profile_in_surface_unit, render_image};
+use crate::render::render::{check_profile, profile_in_surface_unit};
+use crate::render::{analytic_surface, sphere_radiosity};
 
 pub struct SaveReport;
 
@@ -54,8 +54,8 @@ struct Spec {
     eta: f64,
 }
 
-/// Bounds of the render parameters: a 512-px sphere already takes seconds per render (the
-/// forward model is O(pixels^2)), and more than three sizes crowd the section.
+/// Bounds of the render parameters: past 512 px the page grows for nothing, and more than
+/// three sizes crowd the section.
 const MAX_SPHERES: usize = 3;
 const RESOLUTION: std::ops::RangeInclusive<i64> = 16..=512;
 const MAX_SPHERE_MM: f64 = 10_000.0;
@@ -883,8 +883,8 @@ const RENDER_LIGHTS: [(&str, [f64; 3]); 3] = [
 /// Share of the frame's side the rendered sphere spans, leaving a dark border around it.
 const SPHERE_FILL: f64 = 0.9;
 
-/// This node's own code version; its key also carries the renderer's (see `version`).
-const REPORT_VERSION: u32 = 1;
+/// This node's own code version; its key also carries the sphere renders' (see `version`).
+const REPORT_VERSION: u32 = 2;
 
 /// A sphere of `diameter` mm filling SPHERE_FILL of an `n` x `n` grid.
 fn sphere_surface(n: usize, diameter: f64) -> Surface {
@@ -925,25 +925,23 @@ fn render_section(profile: &Profile, spec: &Spec) -> Result<String, NodeError> {
             ([d[0] / len, d[1] / len, d[2] / len], [1.0; 3])
         })
         .collect();
-    // renders[size][light], and how the profile was scaled per size. All renders run at
-    // once: each has serial set-up (tables, tile pyramid) that the others then overlap.
+    // renders[size][light], and how the profile was scaled per size. The forward model on a
+    // sphere is a Legendre series in n.l (see `sphere_radiosity`): one radiosity table per size,
+    // shared by its lights; the sizes run in parallel.
     let mut scenes = vec![];
     let mut placement = vec![];
     for &d in &spec.sphere_mm {
         let sphere = sphere_surface(n, d);
         let (p, how) = profile_for_sphere(profile, &sphere, spec.mm_per_unit)?;
         placement.push(how);
-        scenes.push((sphere, p));
+        scenes.push((sphere, d / 2.0, p));
     }
+    let degree = scenes.iter().map(|(s, r, _)| sphere_radiosity::degree(*r, s.pixel_size)).max().unwrap_or(1);
+    let transmission = sphere_radiosity::Transmission::new(spec.eta, degree)?;
     let renders: Vec<Vec<Image>> = scenes
         .par_iter()
-        .map(|(sphere, p)| {
-            lights
-                .par_iter()
-                .map(|l| render_image(sphere, &compute(sphere, std::slice::from_ref(l), spec.eta), p))
-                .collect()
-        })
-        .collect();
+        .map(|(sphere, radius, p)| sphere_radiosity::render_sphere(sphere, *radius, p, &lights, &transmission))
+        .collect::<Result<_, _>>()?;
     // One exposure per light over all sizes: the back-lit sphere is far darker than the
     // front-lit one, but whether a small sphere glows more than a large one should show.
     let scales: Vec<f64> =
@@ -965,7 +963,11 @@ fn render_section(profile: &Profile, spec: &Spec) -> Result<String, NodeError> {
     let _ = writeln!(
         out,
         "<p>Eq. 3 on analytic spheres of {n}x{n} pixels (the sphere spans {}% of the frame), white distant \
-         lights, eta = {}; each light's renders share one exposure (99th luminance percentile at 0.9).</p>",
+         lights, eta = {}, computed exactly for a sphere: its front and mirrored back are the whole \
+         sphere, so the radiosity B depends only on n·l and is a Legendre series in it (Funk–Hecke theorem, \
+         degree {degree}) whose terms are the products of the profile's and the entry irradiance's \
+         coefficients; each pixel is Ft(eta, n·c)/π B at its centre, with no pixel quadrature. Each light's \
+         renders share one exposure (99th luminance percentile at 0.9).</p>",
         num(SPHERE_FILL * 100.0),
         num(spec.eta)
     );
@@ -1095,14 +1097,15 @@ impl Node for SaveReport {
          and exports (those records), and Renders: the profile by Eq. 3 on analytic spheres of \
          each diameter in `sphere_mm` at `resolution` pixels (the sphere spans 90% of the frame) \
          under three white lights (front key, grazing side, back-lit rim), exposed alike per \
-         light. A profile in object widths is placed at mm_per_unit mm per width, or with \
+         light, computed exactly for the sphere (a Legendre series in n.l). A profile in \
+         object widths is placed at mm_per_unit mm per width, or with \
          mm_per_unit = 0 at the sphere's width (then all sizes look alike). Only `profile` is \
          required; a section without its input says \"not connected\". Image-like inputs must \
          share one size. Pictures over 768 px are box-filtered down."
     }
     fn version(&self) -> u32 {
-        // The sphere renders are the renderer's output: a new renderer version is a new report.
-        REPORT_VERSION * 1000 + crate::render::render::Render.version()
+        // The sphere renders are `sphere_radiosity`'s output: a new version of it is a new report.
+        REPORT_VERSION * 1000 + sphere_radiosity::VERSION
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -1136,7 +1139,7 @@ impl Node for SaveReport {
                 0.0,
                 "mm per object width for a profile in object widths; 0: one width is the sphere's width",
             ),
-            ParamSpec::int("resolution", 128, "side of each render in pixels (16 to 512; cost grows as side^4)"),
+            ParamSpec::int("resolution", 128, "side of each render in pixels (16 to 512)"),
             ParamSpec::float("eta", 1.3, "relative index of refraction of the renders' Fresnel terms"),
         ]
     }
@@ -1157,8 +1160,10 @@ impl Node for SaveReport {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::assemble::irradiance_maps::compute;
     use crate::optics::material;
     use crate::pairs::testing::{int, key_light, num as number, run, sphere, string};
+    use crate::render::render::render_image;
     use bssrdf_api::{Basis, BasisKind, ChannelProfile, HermiteCurve, Light};
     use serde_json::json;
 

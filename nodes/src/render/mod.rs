@@ -6,6 +6,9 @@
 //! - [`analytic_surface`]: a sphere or ellipsoid with exact depth and normals.
 //! - [`known_light`]: one distant light.
 //! - [`composite`]: a render put into a photograph through its matte (material transfer).
+//!
+//! Shared code, not a node: [`sphere_radiosity`], the forward model on an analytic sphere
+//! under distant lights, exactly, as a Legendre series (Funk-Hecke), for the report's renders.
 
 use bssrdf_api::Registry;
 
@@ -15,6 +18,7 @@ pub mod dipole_profile;
 pub mod known_light;
 #[allow(clippy::module_inception)]
 pub mod render;
+pub mod sphere_radiosity;
 
 pub fn register(registry: &mut Registry) {
     registry.register(render::Render);

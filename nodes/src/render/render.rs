@@ -1004,6 +1004,7 @@ pub(crate) fn profile_in_surface_unit(profile: &Profile, surface: &Surface, port
 
 /// The image of the forward model: L on every mask pixel, zero elsewhere, with the far
 /// field summarised ([`Accuracy::Fast`], within 1e-3 relative RMS of the exact sum).
+#[cfg(test)]
 pub(crate) fn render_image(surface: &Surface, irradiance: &Irradiance, profile: &Profile) -> Image {
     render_image_with(surface, irradiance, profile, Accuracy::Fast)
 }
