@@ -548,16 +548,18 @@ fn residual(g: &[[f64; 3]; 3], basis: &[usize], c: usize) -> f64 {
 }
 
 /// Interleaved copies of the histogram of [`MomentScatter`]: lane l of every chunk adds to
-/// copy l % HIST_COPIES, so the pairs of one chunk never wait on each other's additions.
-pub const HIST_COPIES: usize = 16;
+/// copy l % HIST_COPIES, so neighbouring additions rarely wait on each other. Eight copies
+/// measured faster than sixteen (whose histogram no longer fits the L1 cache) and four.
+pub const HIST_COPIES: usize = 8;
 
 /// Scatter K and K r (r in pixel units) of every pair, front and back, into a histogram
 /// over the bins of a [`Binner`], in f32, for the R channels of a [`WeightBasis`].
 ///
 /// The histogram is `HIST_COPIES * bins` slots of S floats (S = 2 R rounded up to a
 /// power of two, so one slot is one vector load and store): slot (copy, bin) holds
-/// K_p, K_p r for p < R. Each copy of a bin sums a few hundred positive terms at most, so
-/// f32 keeps about six digits; [`MomentScatter::bin_sums`] adds the copies in f64.
+/// K_p, K_p r for p < R. Each copy of a bin sums positive terms only, a few hundred with
+/// the fine projection bins, so f32 keeps about six digits; [`MomentScatter::bin_sums`]
+/// adds the copies in f64.
 ///
 /// A chunk's slot offsets and contents are computed in vector registers and staged in
 /// memory; the scalar additions read them one chunk later, when the vector stores have
