@@ -273,13 +273,17 @@ impl ProjAcc {
     }
 }
 
-/// Scratch of one worker, reused across blocks.
-struct Worker {
-    /// The f32 histogram of [`MomentScatter`], its copies summed in f64, and per bin
-    /// `[S0 r, g, b, S1 r, g, b]` (surface-unit-free: r in pixels).
+/// The f32 histogram of [`MomentScatter`], its copies summed in f64, and per bin
+/// `[S0 r, g, b, S1 r, g, b]` (r in pixels).
+struct Histogram {
     hist: Vec<f32>,
     sums: Vec<f64>,
     moments: Vec<[f64; 6]>,
+}
+
+/// Scratch of one worker, reused across blocks.
+struct Worker {
+    histogram: Histogram,
     vals: Vec<[f64; LANES]>,
     acc: Vec<[[f64; LANES]; 3]>,
     /// Ft/pi S0 and Ft/pi S1 (surface unit) of the block's receivers: `[b][c][k]`.
@@ -353,24 +357,27 @@ struct BlockJob<'a, 'b, E: LaneBasis, const R: usize, const S: usize> {
     rows: &'b mut [f64],
 }
 
-impl<E: LaneBasis, const R: usize, const S: usize> BlockJob<'_, '_, E, R, S> {
+impl Histogram {
     /// Sweep receiver (rx, ry, rz) through the moment histogram, plus `also`, and leave the
-    /// per-bin RGB moments in the worker.
+    /// per-bin RGB moments in `moments`.
     #[inline(always)]
-    fn moments<C: Consumer>(&mut self, rx: f32, ry: f32, rz: f32, also: C) {
-        let s = self.setup;
-        let bins = s.binner.bins();
-        let w = &mut *self.worker;
-        w.hist.iter_mut().for_each(|x| *x = 0.0);
-        let sc = MomentScatter::<R, S>::new(s.binner, s.weights, &mut w.hist);
-        let mut both = (also, sc);
-        sweep(s.src, rx, ry, rz, &mut both);
-        both.1.bin_sums(&mut w.sums);
-        for (k, out) in w.moments.iter_mut().enumerate().take(bins) {
-            let slot = &w.sums[k * S..][..S];
+    fn sweep<C: Consumer, const R: usize, const S: usize>(
+        &mut self,
+        binner: Binner,
+        weights: &WeightBasis,
+        src: &Sources,
+        (rx, ry, rz): (f32, f32, f32),
+        also: C,
+    ) {
+        self.hist.iter_mut().for_each(|x| *x = 0.0);
+        let mut both = (also, MomentScatter::<R, S>::new(binner, weights, &mut self.hist));
+        sweep(src, rx, ry, rz, &mut both);
+        both.1.bin_sums(&mut self.sums);
+        for (k, out) in self.moments.iter_mut().enumerate().take(binner.bins()) {
+            let slot = &self.sums[k * S..][..S];
             let k0: [f64; R] = std::array::from_fn(|p| slot[2 * p]);
             let k1: [f64; R] = std::array::from_fn(|p| slot[2 * p + 1]);
-            let (c0, c1) = (s.weights.expand(&k0), s.weights.expand(&k1));
+            let (c0, c1) = (weights.expand(&k0), weights.expand(&k1));
             *out = [c0[0], c0[1], c0[2], c1[0], c1[1], c1[2]];
         }
     }
@@ -387,47 +394,42 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
             let i = self.first + b;
             let (rx, ry, rz) = (s.rec.x[i], s.rec.y[i], s.rec.z[i]);
             let ft = s.rec.ft_over_pi[i];
-            let row = std::mem::take(&mut self.rows);
-            let this = &mut row[b * 3 * m..(b + 1) * 3 * m];
+            let w = &mut *self.worker;
+            let this = &mut self.rows[b * 3 * m..(b + 1) * 3 * m];
+            let at = (rx, ry, rz);
             match s.plan {
                 Plan::Moments => {
-                    self.moments(rx, ry, rz, ());
-                    hist_rows(&s.basis, s.ps, &s.info, &self.worker.moments, this);
+                    w.histogram.sweep::<_, R, S>(s.binner, s.weights, s.src, at, ());
+                    hist_rows(&s.basis, s.ps, &s.info, &w.histogram.moments, this);
                 }
                 Plan::Lanes => {
-                    let w = &mut *self.worker;
                     w.acc.iter_mut().for_each(|a| *a = [[0.0; LANES]; 3]);
-                    let (mut vals, mut acc) = (std::mem::take(&mut w.vals), std::mem::take(&mut w.acc));
-                    let lr = LaneRows {
+                    let mut lr = LaneRows {
                         lanes: s.lanes,
                         src: s.src,
                         ps: s.ps,
                         radius: s.basis.radius,
-                        vals: &mut vals,
-                        acc: &mut acc,
+                        vals: &mut w.vals,
+                        acc: &mut w.acc,
                     };
                     if s.projection {
-                        self.moments(rx, ry, rz, lr);
+                        w.histogram.sweep::<_, R, S>(s.binner, s.weights, s.src, at, lr);
                     } else {
-                        let mut lr = lr;
                         sweep(s.src, rx, ry, rz, &mut lr);
                     }
-                    for (h, a) in acc.iter().enumerate() {
+                    for (h, a) in w.acc.iter().enumerate() {
                         for c in 0..3 {
                             this[c * m + h] = a[c].iter().sum();
                         }
                     }
-                    self.worker.vals = vals;
-                    self.worker.acc = acc;
                 }
             }
             this.iter_mut().for_each(|v| *v *= ft);
-            self.rows = row;
             if s.projection {
                 let w = &mut *self.worker;
                 let s0 = &mut w.s0[b * 3 * bins..(b + 1) * 3 * bins];
                 let s1 = &mut w.s1[b * 3 * bins..(b + 1) * 3 * bins];
-                for (k, bin) in w.moments.iter().enumerate().take(bins) {
+                for (k, bin) in w.histogram.moments.iter().enumerate().take(bins) {
                     for c in 0..3 {
                         s0[c * bins + k] = ft * bin[c];
                         s1[c * bins + k] = ft * s.ps * bin[3 + c];
@@ -596,9 +598,11 @@ fn assemble_with<E: LaneBasis, const R: usize, const S: usize>(setup: &Setup<E>)
     let histogram = matches!(plan, Plan::Moments) || projection;
     let mut rows = vec![0.0; n * 3 * m];
     let new_worker = || Worker {
-        hist: if histogram { vec![0.0; MomentScatter::<R, S>::len(bins)] } else { vec![] },
-        sums: vec![],
-        moments: if histogram { vec![[0.0; 6]; bins] } else { vec![] },
+        histogram: Histogram {
+            hist: if histogram { vec![0.0; MomentScatter::<R, S>::len(bins)] } else { vec![] },
+            sums: vec![],
+            moments: if histogram { vec![[0.0; 6]; bins] } else { vec![] },
+        },
         vals: if matches!(plan, Plan::Lanes) { vec![[0.0; LANES]; m] } else { vec![] },
         acc: if matches!(plan, Plan::Lanes) { vec![[[0.0; LANES]; 3]; m] } else { vec![] },
         s0: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
