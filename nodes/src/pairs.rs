@@ -558,38 +558,52 @@ pub const HIST_COPIES: usize = 8;
 /// The histogram is `HIST_COPIES * bins` slots of S floats (S = 2 R rounded up to a
 /// power of two, so one slot is one vector load and store): slot (copy, bin) holds
 /// K_p, K_p r for p < R. Each copy of a bin sums positive terms only, a few hundred with
-/// the fine projection bins, so f32 keeps about six digits; [`MomentScatter::bin_sums`]
+/// the fine projection bins, so f32 keeps about six digits; [`MomentScatter::take_sums`]
 /// adds the copies in f64.
-///
-/// A chunk's slot offsets and contents are computed in vector registers and staged in
-/// memory; the scalar additions read them one chunk later, when the vector stores have
-/// long reached the cache instead of waiting on store forwarding.
 pub struct MomentScatter<'a, const R: usize, const S: usize> {
     binner: Binner,
     weights: &'a WeightBasis,
     hist: &'a mut [f32],
     bins: usize,
-    staged: [Staged<R>; 2],
-    /// Index of the staged chunk not yet added, if any.
-    pending: Option<usize>,
 }
 
-/// Slot offsets and contents of one chunk, front then back.
+/// Slot offsets and addends of one side of a chunk, from its squared distances and weights.
+#[inline(always)]
+fn stage_side<const R: usize, const S: usize>(
+    binner: &Binner,
+    copy: &[u32; LANES],
+    u: &[f32; LANES],
+    k: &[[f32; LANES]; R],
+    off: &mut [u32; LANES],
+    add: &mut [[f32; S]; LANES],
+) {
+    for l in 0..LANES {
+        let r = u[l].sqrt();
+        off[l] = (binner.index(u[l], r) as u32 + copy[l]) * S as u32;
+        let mut a = [0f32; S];
+        for p in 0..R {
+            a[2 * p] = k[p][l];
+            a[2 * p + 1] = k[p][l] * r;
+        }
+        add[l] = a;
+    }
+}
+
+/// Slot offsets and addends of one chunk, front then back: an addend is a whole slot, so
+/// the scalar loop adds it with one vector load, add and store.
 #[derive(Clone, Copy)]
-struct Staged<const R: usize> {
+struct Staged<const S: usize> {
     off: [[u32; LANES]; 2],
-    k: [[[f32; LANES]; R]; 2],
-    kr: [[[f32; LANES]; R]; 2],
+    add: [[[f32; S]; LANES]; 2],
 }
 
 impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
-    /// A scatter into `hist` (of [`MomentScatter::len`]`(binner.bins())` floats, zeroed by
-    /// the caller) over the channels of `weights`, which must have rank R.
+    /// A scatter into `hist` (of [`MomentScatter::len`]`(binner.bins())` floats, all zero)
+    /// over the channels of `weights`, which must have rank R.
     pub fn new(binner: Binner, weights: &'a WeightBasis, hist: &'a mut [f32]) -> Self {
         let bins = binner.bins();
         assert!(S >= 2 * R && weights.rank() == R && hist.len() >= Self::len(bins));
-        let empty = Staged { off: [[0; LANES]; 2], k: [[[0.0; LANES]; R]; 2], kr: [[[0.0; LANES]; R]; 2] };
-        MomentScatter { binner, weights, hist, bins, staged: [empty; 2], pending: None }
+        MomentScatter { binner, weights, hist, bins }
     }
 
     /// Length of the histogram for `bins` bins.
@@ -597,83 +611,85 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
         HIST_COPIES * bins * S
     }
 
+    /// Add every pair seen from receiver (rx, ry, rz), front and back, and feed each chunk
+    /// to `also` as [`sweep`] would.
+    ///
+    /// A chunk's slot offsets and addends are computed in vector registers and staged in
+    /// memory; the scalar additions read them one chunk later, when the vector stores have
+    /// long reached the cache instead of waiting on store forwarding. The loop keeps the
+    /// binner and pointers in locals: the histogram is written through a raw pointer, after
+    /// which the compiler would otherwise reload every field per chunk.
+    #[inline(always)]
+    pub fn sweep<C: Consumer>(&mut self, src: &Sources, rx: f32, ry: f32, rz: f32, also: &mut C) {
+        let binner = self.binner;
+        let base = self.hist.as_mut_ptr();
+        let copy: [u32; LANES] = std::array::from_fn(|l| (l % HIST_COPIES * self.bins) as u32);
+        let (front, back): ([&[f32]; R], [&[f32]; R]) =
+            (std::array::from_fn(|p| &self.weights.front[p][..]), std::array::from_fn(|p| &self.weights.back[p][..]));
+        let mut staged = [Staged::<S> { off: [[0; LANES]; 2], add: [[[0.0; S]; LANES]; 2] }; 2];
+        let chunks = src.x.len() / LANES;
+        for n in 0..=chunks {
+            let (cur, prev) = staged.split_at_mut(1);
+            let (cur, prev) = if n % 2 == 0 { (&mut cur[0], &prev[0]) } else { (&mut prev[0], &cur[0]) };
+            if n < chunks {
+                let j0 = n * LANES;
+                let lanes = j0..j0 + LANES;
+                let at = |v: &[f32]| -> [f32; LANES] { v[lanes.clone()].try_into().expect("padded to whole chunks") };
+                let (x, y, zf, zb) = (at(&src.x), at(&src.y), at(&src.zf), at(&src.zb));
+                let mut uf = [0f32; LANES];
+                let mut ub = [0f32; LANES];
+                for l in 0..LANES {
+                    uf[l] = pair_u(rx, ry, rz, x[l], y[l], zf[l]);
+                    ub[l] = pair_u(rx, ry, rz, x[l], y[l], zb[l]);
+                }
+                let chunk = Chunk {
+                    j0,
+                    uf: &uf,
+                    ub: &ub,
+                    kf: src.kf[lanes.clone()].try_into().expect("padded to whole chunks"),
+                    kb: src.kb[lanes.clone()].try_into().expect("padded to whole chunks"),
+                };
+                also.chunk(&chunk);
+                let [off_f, off_b] = &mut cur.off;
+                let [add_f, add_b] = &mut cur.add;
+                stage_side::<R, S>(&binner, &copy, &uf, &std::array::from_fn(|p| at(front[p])), off_f, add_f);
+                stage_side::<R, S>(&binner, &copy, &ub, &std::array::from_fn(|p| at(back[p])), off_b, add_b);
+            }
+            if n > 0 {
+                // The barrier keeps the compiler from extracting lanes from registers with
+                // shuffles, which cost more than loads.
+                let st = std::hint::black_box(prev);
+                for side in 0..2 {
+                    for l in 0..LANES {
+                        // SAFETY: Binner::index < bins, and the copy offset keeps the slot
+                        // below HIST_COPIES * bins, the histogram's length in slots (checked
+                        // in `new`).
+                        let slot = unsafe { &mut *base.add(st.off[side][l] as usize).cast::<[f32; S]>() };
+                        let add = st.add[side][l];
+                        let mut v = *slot;
+                        for e in 0..S {
+                            v[e] += add[e];
+                        }
+                        *slot = v;
+                    }
+                }
+            }
+        }
+        also.finish();
+    }
+
     /// Per bin, the sums over copies of K_p and K_p r per basis channel p, in f64:
-    /// `out[bin * S + 2 p]` and `out[bin * S + 2 p + 1]`. Only after the sweep's `finish`.
-    pub fn bin_sums(&self, out: &mut Vec<f64>) {
-        debug_assert!(self.pending.is_none());
+    /// `out[bin * S + 2 p]` and `out[bin * S + 2 p + 1]`. Leaves the histogram zeroed for
+    /// the next sweep.
+    pub fn take_sums(&mut self, out: &mut Vec<f64>) {
         let n = self.bins * S;
         out.clear();
         out.resize(n, 0.0);
-        for copy in self.hist.chunks_exact(n).take(HIST_COPIES) {
-            for (o, &h) in out.iter_mut().zip(copy) {
-                *o += h as f64;
+        for copy in self.hist.chunks_exact_mut(n).take(HIST_COPIES) {
+            for (o, h) in out.iter_mut().zip(copy) {
+                *o += *h as f64;
+                *h = 0.0;
             }
-        }
-    }
-
-    #[inline(always)]
-    fn stage(&mut self, c: &Chunk, into: usize) {
-        let st = &mut self.staged[into];
-        for (side, (u, w)) in [(c.uf, &self.weights.front), (c.ub, &self.weights.back)].into_iter().enumerate() {
-            let src: [&[f32; LANES]; R] =
-                std::array::from_fn(|p| w[p][c.j0..c.j0 + LANES].try_into().expect("full chunk"));
-            for l in 0..LANES {
-                let r = u[l].sqrt();
-                let copy = (l % HIST_COPIES * self.bins) as u32;
-                st.off[side][l] = (self.binner.index(u[l], r) as u32 + copy) * S as u32;
-                for (p, k) in src.iter().enumerate() {
-                    st.k[side][p][l] = k[l];
-                    st.kr[side][p][l] = k[l] * r;
-                }
-            }
-        }
-    }
-
-    #[inline(always)]
-    fn add(&mut self, from: usize) {
-        let base = self.hist.as_mut_ptr();
-        // The barrier keeps the compiler from extracting lanes from registers with
-        // shuffles, which cost more than loads.
-        let st = std::hint::black_box(&self.staged[from]);
-        for side in 0..2 {
-            for l in 0..LANES {
-                // SAFETY: Binner::index < bins, and the copy offset keeps the slot below
-                // HIST_COPIES * bins, the histogram's length in slots (checked in `new`).
-                let slot = unsafe { &mut *base.add(st.off[side][l] as usize).cast::<[f32; S]>() };
-                // Whole-slot loads and stores through locals, so the adds become one vector op.
-                let mut add = [0f32; S];
-                for p in 0..R {
-                    add[2 * p] = st.k[side][p][l];
-                    add[2 * p + 1] = st.kr[side][p][l];
-                }
-                let mut v = *slot;
-                for e in 0..S {
-                    v[e] += add[e];
-                }
-                *slot = v;
-            }
-        }
-    }
-}
-
-impl<const R: usize, const S: usize> Consumer for MomentScatter<'_, R, S> {
-    #[inline(always)]
-    fn chunk(&mut self, c: &Chunk) {
-        let next = match self.pending {
-            Some(p) => 1 - p,
-            None => 0,
-        };
-        self.stage(c, next);
-        if let Some(p) = self.pending {
-            self.add(p);
-        }
-        self.pending = Some(next);
-    }
-
-    #[inline(always)]
-    fn finish(&mut self) {
-        if let Some(p) = self.pending.take() {
-            self.add(p);
         }
     }
 }

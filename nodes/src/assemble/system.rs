@@ -359,7 +359,7 @@ struct BlockJob<'a, 'b, E: LaneBasis, const R: usize, const S: usize> {
 
 impl Histogram {
     /// Sweep receiver (rx, ry, rz) through the moment histogram, plus `also`, and leave the
-    /// per-bin RGB moments in `moments`.
+    /// per-bin RGB moments in `moments` (and the histogram zeroed).
     #[inline(always)]
     fn sweep<C: Consumer, const R: usize, const S: usize>(
         &mut self,
@@ -367,18 +367,21 @@ impl Histogram {
         weights: &WeightBasis,
         src: &Sources,
         (rx, ry, rz): (f32, f32, f32),
-        also: C,
+        mut also: C,
     ) {
-        self.hist.iter_mut().for_each(|x| *x = 0.0);
-        let mut both = (also, MomentScatter::<R, S>::new(binner, weights, &mut self.hist));
-        sweep(src, rx, ry, rz, &mut both);
-        both.1.bin_sums(&mut self.sums);
-        for (k, out) in self.moments.iter_mut().enumerate().take(binner.bins()) {
-            let slot = &self.sums[k * S..][..S];
-            let k0: [f64; R] = std::array::from_fn(|p| slot[2 * p]);
-            let k1: [f64; R] = std::array::from_fn(|p| slot[2 * p + 1]);
-            let (c0, c1) = (weights.expand(&k0), weights.expand(&k1));
-            *out = [c0[0], c0[1], c0[2], c1[0], c1[1], c1[2]];
+        let mut scatter = MomentScatter::<R, S>::new(binner, weights, &mut self.hist);
+        scatter.sweep(src, rx, ry, rz, &mut also);
+        scatter.take_sums(&mut self.sums);
+        let coef = weights.coef;
+        for (out, slot) in self.moments.iter_mut().zip(self.sums.chunks_exact(S)) {
+            let mut m = [0f64; 6];
+            for c in 0..3 {
+                for p in 0..R {
+                    m[c] += coef[c][p] * slot[2 * p];
+                    m[3 + c] += coef[c][p] * slot[2 * p + 1];
+                }
+            }
+            *out = m;
         }
     }
 }
