@@ -327,9 +327,12 @@ impl Binner {
 
     #[inline(always)]
     pub fn coarse_of(&self, u: f32, r: f32) -> i32 {
-        // SAFETY: r >= 0 and `min` returns cap for NaN, so the value is in [0, cap], a range
-        // that fits i32 (cap is a bin count).
-        let c: i32 = unsafe { (r * self.scale).min(self.cap).to_int_unchecked() };
+        let x = r * self.scale;
+        // Written as a comparison (cap for NaN too), which is one vector min; `f32::min`'s
+        // NaN rule costs two more instructions per vector.
+        let x = if x < self.cap { x } else { self.cap };
+        // SAFETY: r >= 0, so x is in [0, cap], a range that fits i32 (cap is a bin count).
+        let c: i32 = unsafe { x.to_int_unchecked() };
         c + (u > self.cut) as i32
     }
 
