@@ -688,12 +688,15 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
         let n = self.bins * S;
         out.clear();
         out.resize(n, 0.0);
-        for copy in self.hist.chunks_exact_mut(n).take(HIST_COPIES) {
-            for (o, h) in out.iter_mut().zip(copy) {
-                *o += *h as f64;
-                *h = 0.0;
+        let hist = &mut self.hist[..HIST_COPIES * n];
+        for (e, o) in out.iter_mut().enumerate() {
+            let mut sum = 0.0;
+            for copy in 0..HIST_COPIES {
+                sum += hist[copy * n + e] as f64;
             }
+            *o = sum;
         }
+        hist.fill(0.0);
     }
 }
 

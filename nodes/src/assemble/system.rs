@@ -22,6 +22,8 @@ use bssrdf_api::{
     Basis, BasisKind, ChannelSystem, ImageValue, Irradiance, KernelProjection, LinearSystem, MaskValue, Matrix,
     NodeError, ParamSpec, Params, PortSpec, RunContext, Surface, Value, ValueType,
 };
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 use serde::Deserialize;
 
@@ -531,32 +533,14 @@ fn project_block(proj: &mut ProjAcc, s0: &[f64], s1: &[f64], rows: &[f64], count
             }
         }
     }
+    // W_c += A_c^T S0_c and C_c += A_c^T S1_c over the block: (m x count) times
+    // (count x bins), as strided views of the row and moment blocks.
     for &c in proj.chans {
-        for h in 0..m {
-            let wrow = &mut proj.w[(c * m + h) * bins..][..bins];
-            let crow = &mut proj.c[(c * m + h) * bins..][..bins];
-            let mut b = 0;
-            // Four receivers at a time: each accumulator row is loaded and stored once per
-            // four products.
-            while b + 4 <= count {
-                let a: [f64; 4] = std::array::from_fn(|q| rows[(b + q) * 3 * m + c * m + h]);
-                let s: [&[f64]; 4] = std::array::from_fn(|q| &s0[((b + q) * 3 + c) * bins..][..bins]);
-                let t: [&[f64]; 4] = std::array::from_fn(|q| &s1[((b + q) * 3 + c) * bins..][..bins]);
-                for k in 0..bins {
-                    wrow[k] += a[0] * s[0][k] + a[1] * s[1][k] + a[2] * s[2][k] + a[3] * s[3][k];
-                    crow[k] += a[0] * t[0][k] + a[1] * t[1][k] + a[2] * t[2][k] + a[3] * t[3][k];
-                }
-                b += 4;
-            }
-            while b < count {
-                let a = rows[b * 3 * m + c * m + h];
-                let (s, t) = (&s0[(b * 3 + c) * bins..][..bins], &s1[(b * 3 + c) * bins..][..bins]);
-                for k in 0..bins {
-                    wrow[k] += a * s[k];
-                    crow[k] += a * t[k];
-                }
-                b += 1;
-            }
+        let a_t = MatRef::from_row_major_slice_with_stride(&rows[c * m..], count, m, 3 * m).transpose();
+        for (acc, moments) in [(&mut proj.w, s0), (&mut proj.c, s1)] {
+            let dst = MatMut::from_row_major_slice_mut(&mut acc[c * m * bins..][..m * bins], m, bins);
+            let rhs = MatRef::from_row_major_slice_with_stride(&moments[c * bins..], count, bins, 3 * bins);
+            matmul(dst, Accum::Add, a_t, rhs, 1.0, Par::Seq);
         }
     }
 }
