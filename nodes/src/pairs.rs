@@ -327,24 +327,45 @@ impl Binner {
 
     #[inline(always)]
     pub fn coarse_of(&self, u: f32, r: f32) -> i32 {
+        self.coarse_with::<true>(u, r)
+    }
+
+    /// [`Binner::coarse_of`], with the cut test compiled out when `CUT` is false, which is
+    /// exact when the binner has no cut ([`Binner::has_cut`] false: u > infinity never holds).
+    #[inline(always)]
+    fn coarse_with<const CUT: bool>(&self, u: f32, r: f32) -> i32 {
         let x = r * self.scale;
         // Written as a comparison (cap for NaN too), which is one vector min; `f32::min`'s
         // NaN rule costs two more instructions per vector.
         let x = if x < self.cap { x } else { self.cap };
         // SAFETY: r >= 0, so x is in [0, cap], a range that fits i32 (cap is a bin count).
         let c: i32 = unsafe { x.to_int_unchecked() };
-        c + (u > self.cut) as i32
+        if CUT {
+            c + (u > self.cut) as i32
+        } else {
+            c
+        }
     }
 
     /// Bin of a pair with squared distance u and distance r = sqrt(u).
     #[inline(always)]
     pub fn index(&self, u: f32, r: f32) -> i32 {
-        self.quantum(u) + self.coarse_of(u, r)
+        self.index_with::<true>(u, r)
+    }
+
+    #[inline(always)]
+    fn index_with<const CUT: bool>(&self, u: f32, r: f32) -> i32 {
+        self.quantum(u) + self.coarse_with::<CUT>(u, r)
+    }
+
+    /// Whether a coarse index can be raised by the cut (a finite cut).
+    pub fn has_cut(&self) -> bool {
+        self.cut.is_finite()
     }
 
     /// Number of bins; every index is below it.
     pub fn bins(&self) -> usize {
-        let coarse_max = self.cap as usize + usize::from(self.cut.is_finite());
+        let coarse_max = self.cap as usize + usize::from(self.has_cut());
         (self.q_top + 1) as usize + coarse_max + 1
     }
 
@@ -572,7 +593,7 @@ pub struct MomentScatter<'a, const R: usize, const S: usize> {
 
 /// Slot offsets and addends of one side of a chunk, from its squared distances and weights.
 #[inline(always)]
-fn stage_side<const R: usize, const S: usize>(
+fn stage_side<const R: usize, const S: usize, const CUT: bool>(
     binner: &Binner,
     copy: &[u32; LANES],
     u: &[f32; LANES],
@@ -582,7 +603,7 @@ fn stage_side<const R: usize, const S: usize>(
 ) {
     for l in 0..LANES {
         let r = u[l].sqrt();
-        off[l] = (binner.index(u[l], r) as u32 + copy[l]) * S as u32;
+        off[l] = (binner.index_with::<CUT>(u[l], r) as u32 + copy[l]) * S as u32;
         let mut a = [0f32; S];
         for p in 0..R {
             a[2 * p] = k[p][l];
@@ -624,6 +645,15 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
     /// which the compiler would otherwise reload every field per chunk.
     #[inline(always)]
     pub fn sweep<C: Consumer>(&mut self, src: &Sources, rx: f32, ry: f32, rz: f32, also: &mut C) {
+        if self.binner.has_cut() {
+            self.sweep_with::<C, true>(src, rx, ry, rz, also)
+        } else {
+            self.sweep_with::<C, false>(src, rx, ry, rz, also)
+        }
+    }
+
+    #[inline(always)]
+    fn sweep_with<C: Consumer, const CUT: bool>(&mut self, src: &Sources, rx: f32, ry: f32, rz: f32, also: &mut C) {
         let binner = self.binner;
         let base = self.hist.as_mut_ptr();
         let copy: [u32; LANES] = std::array::from_fn(|l| (l % HIST_COPIES * self.bins) as u32);
@@ -655,8 +685,8 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
                 also.chunk(&chunk);
                 let [off_f, off_b] = &mut cur.off;
                 let [add_f, add_b] = &mut cur.add;
-                stage_side::<R, S>(&binner, &copy, &uf, &std::array::from_fn(|p| at(front[p])), off_f, add_f);
-                stage_side::<R, S>(&binner, &copy, &ub, &std::array::from_fn(|p| at(back[p])), off_b, add_b);
+                stage_side::<R, S, CUT>(&binner, &copy, &uf, &std::array::from_fn(|p| at(front[p])), off_f, add_f);
+                stage_side::<R, S, CUT>(&binner, &copy, &ub, &std::array::from_fn(|p| at(back[p])), off_b, add_b);
             }
             if n > 0 {
                 // The barrier keeps the compiler from extracting lanes from registers with

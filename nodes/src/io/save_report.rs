@@ -946,13 +946,17 @@ fn render_section(profile: &Profile, spec: &Spec) -> Result<String, NodeError> {
     // front-lit one, but whether a small sphere glows more than a large one should show.
     let scales: Vec<f64> =
         (0..lights.len()).map(|l| shared_scale(&renders.iter().map(|row| &row[l]).collect::<Vec<_>>())).collect();
+    let uris: Vec<Vec<String>> = renders
+        .par_iter()
+        .map(|row| row.par_iter().zip(&scales).map(|(image, &scale)| Picture::tone_mapped(image, scale).uri()).collect())
+        .collect::<Result<_, _>>()?;
     let mut out = String::new();
-    for (s, row) in renders.iter().enumerate() {
+    for (s, row) in uris.iter().enumerate() {
         let _ = writeln!(out, "<h3>{} mm sphere</h3>\n<div class=\"grid\">", num(spec.sphere_mm[s]));
-        for (l, image) in row.iter().enumerate() {
+        for (l, uri) in row.iter().enumerate() {
             let d = lights[l].0;
             out.push_str(&figure(
-                &Picture::tone_mapped(image, scales[l]).uri()?,
+                uri,
                 &format!("{} mm sphere, {} light", num(spec.sphere_mm[s]), RENDER_LIGHTS[l].0),
                 &format!("{}: light ({}, {}, {})", RENDER_LIGHTS[l].0, num(d[0]), num(d[1]), num(d[2])),
                 "render",
@@ -1031,23 +1035,28 @@ fn report(inp: &Inputs, spec: &Spec) -> Result<String, NodeError> {
     let size = inp.check()?;
     // One shrink factor for every picture at the input's resolution, so they line up.
     let k = size.map_or(1, |(w, h)| w.max(h).div_ceil(MAX_DISPLAY_SIDE));
-    let content = [
-        (input_section(inp, k)?, "The photograph, the object's matte O and the usable set I after highlight removal."),
-        (geometry_section(inp, k)?, "The front surface the solver used."),
-        (light_section(inp, k)?, "Distant lights, as directions towards each light."),
-        (irradiance_section(inp, k)?, "Irradiance maps E and E_b of Eq. 2."),
-        (profile_section(inp.profile)?, "The estimated diffusion profile Rd(r)."),
-        (record_html(inp.diagnostics, "diagnostics"), "The solver's diagnostics."),
-        (
-            format!(
-                "<h3>Dipole fit</h3>\n{}<h3>Exports</h3>\n{}",
-                record_html(inp.dipole, "dipole"),
-                record_html(inp.exports, "exports")
-            ),
-            "The dipole fitted to the profile and the parameters exported for renderers.",
-        ),
-        (render_section(inp.profile, spec)?, "The profile rendered on spheres of known size."),
+    let fit = || {
+        Ok(format!(
+            "<h3>Dipole fit</h3>\n{}<h3>Exports</h3>\n{}",
+            record_html(inp.dipole, "dipole"),
+            record_html(inp.exports, "exports")
+        ))
+    };
+    let diagnostics = || Ok(record_html(inp.diagnostics, "diagnostics"));
+    // The sections are independent (pictures to encode, plots to draw, spheres to render),
+    // so they are built in parallel.
+    let builders: [(&(dyn Fn() -> Result<String, NodeError> + Sync), &str); 8] = [
+        (&|| input_section(inp, k), "The photograph, the object's matte O and the usable set I after highlight removal."),
+        (&|| geometry_section(inp, k), "The front surface the solver used."),
+        (&|| light_section(inp, k), "Distant lights, as directions towards each light."),
+        (&|| irradiance_section(inp, k), "Irradiance maps E and E_b of Eq. 2."),
+        (&|| profile_section(inp.profile), "The estimated diffusion profile Rd(r)."),
+        (&diagnostics, "The solver's diagnostics."),
+        (&fit, "The dipole fitted to the profile and the parameters exported for renderers."),
+        (&|| render_section(inp.profile, spec), "The profile rendered on spheres of known size."),
     ];
+    let html: Vec<String> = builders.par_iter().map(|(build, _)| build()).collect::<Result<_, _>>()?;
+    let content: Vec<(String, &str)> = html.into_iter().zip(builders.iter().map(|(_, intro)| *intro)).collect();
     let mut body = String::new();
     for ((id, title), (html, intro)) in SECTIONS.iter().zip(&content) {
         section(&mut body, id, title, intro, html);

@@ -8,7 +8,8 @@
 
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{ChannelProfile, LinearSystem, Matrix, NodeError, PortSpec, Profile, Record, Value, ValueType};
-use faer::{Mat, Side};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par, Side};
 use rayon::prelude::*;
 use serde_json::{json, Map, Value as Json};
 
@@ -143,34 +144,34 @@ pub(crate) struct NormalEquations {
     pub c: Vec<f64>,
 }
 
+/// `G = A^T A` over the columns `kept` of A (row-major, k x k, exactly symmetric) and, when
+/// b is given, `A^T b` over them (else empty): matrix products over a column-major copy of
+/// the kept columns.
+pub(crate) fn gram(a: &Matrix, kept: &[usize], b: Option<&[f64]>) -> (Vec<f64>, Vec<f64>) {
+    let (n, k) = (a.rows, kept.len());
+    let full = MatRef::from_row_major_slice(&a.data, a.rows, a.cols);
+    let columns = Mat::from_fn(n, k, |i, p| full[(i, kept[p])]);
+    let mut product = Mat::<f64>::zeros(k, k);
+    matmul(product.as_mut(), Accum::Replace, columns.transpose(), columns.as_ref(), 1.0, Par::Seq);
+    // The upper triangle mirrored, so G is exactly symmetric whatever the product's
+    // summation order.
+    let g = (0..k * k).map(|e| (e / k, e % k)).map(|(p, q)| product[(p.min(q), p.max(q))]).collect();
+    let c = match b {
+        Some(b) => {
+            let mut rhs = Mat::<f64>::zeros(k, 1);
+            let b = MatRef::from_column_major_slice(b, n, 1);
+            matmul(rhs.as_mut(), Accum::Replace, columns.transpose(), b, 1.0, Par::Seq);
+            (0..k).map(|p| rhs[(p, 0)]).collect()
+        }
+        None => vec![],
+    };
+    (g, c)
+}
+
 impl NormalEquations {
     pub fn form(a: &Matrix, b: &[f64], kept: &[usize]) -> Self {
-        let k = kept.len();
-        let mut g = vec![0.0; k * k];
-        let mut c = vec![0.0; k];
-        let mut row = vec![0.0; k];
-        for (i, &bi) in b.iter().enumerate() {
-            let full = a.row(i);
-            for (r, &j) in row.iter_mut().zip(kept) {
-                *r = full[j];
-            }
-            for p in 0..k {
-                let rp = row[p];
-                if rp == 0.0 {
-                    continue;
-                }
-                c[p] += rp * bi;
-                for q in p..k {
-                    g[p * k + q] += rp * row[q];
-                }
-            }
-        }
-        for p in 0..k {
-            for q in 0..p {
-                g[p * k + q] = g[q * k + p];
-            }
-        }
-        NormalEquations { k, g, c }
+        let (g, c) = gram(a, kept, Some(b));
+        NormalEquations { k: kept.len(), g, c }
     }
 
     /// `out = G x`.
