@@ -535,9 +535,10 @@ fn fit(obj: &Objective, eta: f64) -> Result<Fit, String> {
     let theta_at = |i: usize, j: usize| {
         [ext0 + (ext1 - ext0) * i as f64 / (n_ext - 1) as f64, alb0 + (alb1 - alb0) * j as f64 / (n_alb - 1) as f64]
     };
-    let grid: Vec<f64> = (0..n_ext)
-        .flat_map(|i| (0..n_alb).map(move |j| (i, j)))
-        .map(|(i, j)| work.cost(obj, theta_at(i, j), eta))
+    // The grid's costs are independent: in parallel, one scratch per rayon job.
+    let grid: Vec<f64> = (0..n_ext * n_alb)
+        .into_par_iter()
+        .map_init(Work::default, |work, e| work.cost(obj, theta_at(e / n_alb, e % n_alb), eta))
         .collect();
     let at = |i: usize, j: usize| grid[i * n_alb + j];
     let mut minima: Vec<(f64, [f64; 2])> = Vec::new();
