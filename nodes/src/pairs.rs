@@ -661,13 +661,23 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
             (std::array::from_fn(|p| &self.weights.front[p][..]), std::array::from_fn(|p| &self.weights.back[p][..]));
         let mut staged = [Staged::<S> { off: [[0; LANES]; 2], add: [[[0.0; S]; LANES]; 2] }; 2];
         let chunks = src.x.len() / LANES;
+        let whole = chunks * LANES;
+        // Every array holds `whole` entries or more, so the chunk reads below need no bounds
+        // checks (they cost a compare and branch per array per chunk).
+        let lengths = [src.y.len(), src.zf.len(), src.zb.len(), src.kf.len(), src.kb.len()];
+        assert!(lengths.into_iter().chain(front.iter().chain(&back).map(|w| w.len())).all(|n| n >= whole));
+        #[inline(always)]
+        fn chunk_of<T: Copy>(v: &[T], j0: usize) -> &[T; LANES] {
+            debug_assert!(j0 + LANES <= v.len());
+            // SAFETY: j0 + LANES <= whole <= v.len(), asserted above for every array read.
+            unsafe { &*v.as_ptr().add(j0).cast::<[T; LANES]>() }
+        }
         for n in 0..=chunks {
             let (cur, prev) = staged.split_at_mut(1);
             let (cur, prev) = if n % 2 == 0 { (&mut cur[0], &prev[0]) } else { (&mut prev[0], &cur[0]) };
             if n < chunks {
                 let j0 = n * LANES;
-                let lanes = j0..j0 + LANES;
-                let at = |v: &[f32]| -> [f32; LANES] { v[lanes.clone()].try_into().expect("padded to whole chunks") };
+                let at = |v: &[f32]| -> [f32; LANES] { *chunk_of(v, j0) };
                 let (x, y, zf, zb) = (at(&src.x), at(&src.y), at(&src.zf), at(&src.zb));
                 let mut uf = [0f32; LANES];
                 let mut ub = [0f32; LANES];
@@ -679,8 +689,8 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
                     j0,
                     uf: &uf,
                     ub: &ub,
-                    kf: src.kf[lanes.clone()].try_into().expect("padded to whole chunks"),
-                    kb: src.kb[lanes.clone()].try_into().expect("padded to whole chunks"),
+                    kf: chunk_of(&src.kf, j0),
+                    kb: chunk_of(&src.kb, j0),
                 };
                 also.chunk(&chunk);
                 let [off_f, off_b] = &mut cur.off;
