@@ -674,15 +674,20 @@ pub(crate) fn run<E: LaneBasis>(
 pub(crate) fn system(prob: &Problem, basis: Basis, out: Assembled) -> LinearSystem {
     let n = prob.receivers.len();
     let m = basis.count;
-    let mut proj = out.projection.map(|p| p.map(Some));
-    let channels = (0..3)
-        .map(|c| {
+    let projections: [Option<KernelProjection>; 3] = match out.projection {
+        Some(p) => p.map(Some),
+        None => [None, None, None],
+    };
+    let channels = projections
+        .into_par_iter()
+        .enumerate()
+        .map(|(c, projection)| {
             let mut a = Matrix::zeros(n, m);
             for i in 0..n {
                 a.row_mut(i).copy_from_slice(&out.rows[(i * 3 + c) * m..][..m]);
             }
             let b = prob.receivers.iter().map(|&p| prob.image.data[p as usize][c] as f64).collect();
-            ChannelSystem { a, b, projection: proj.as_mut().and_then(|p| p[c].take()) }
+            ChannelSystem { a, b, projection }
         })
         .collect();
     LinearSystem {
