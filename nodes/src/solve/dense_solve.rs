@@ -201,24 +201,24 @@ fn solve_monotone(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
     let (a, b) = (problem.a, problem.b);
     let rows = a.rows.max(k + 1);
     let mut c = Mat::<f64>::zeros(rows, k + 1);
-    for i in 0..a.rows {
-        let mut cumulative = 0.0;
-        for (q, &j) in kept.iter().enumerate() {
-            cumulative += a.get(i, j);
-            c[(i, q)] = cumulative;
+    // Column by column (the matrix is column-major): column q is column q - 1 plus A's.
+    let mut cumulative = vec![0.0; a.rows];
+    let mut norms = Vec::with_capacity(k);
+    for (q, &j) in kept.iter().enumerate() {
+        for (i, s) in cumulative.iter_mut().enumerate() {
+            *s += a.data[i * a.cols + j];
         }
-        c[(i, k)] = b[i];
-    }
-    // Unit columns, as for the other methods: the cumulative sums grow with q.
-    let norms: Vec<f64> = (0..k).map(|q| (0..a.rows).map(|i| c[(i, q)].powi(2)).sum::<f64>().sqrt()).collect();
-    for (q, &n) in norms.iter().enumerate() {
+        // Unit columns, as for the other methods: the cumulative sums grow with q.
+        let n = cumulative.iter().map(|v| v * v).sum::<f64>().sqrt();
         if !(n > 0.0 && n.is_finite()) {
             return Err(format!("cumulative column {q} of A has norm {n}; the system has no signal"));
         }
-        for i in 0..a.rows {
-            c[(i, q)] /= n;
+        for (out, s) in c.col_as_slice_mut(q).iter_mut().zip(&cumulative) {
+            *out = s / n;
         }
+        norms.push(n);
     }
+    c.col_as_slice_mut(k)[..a.rows].copy_from_slice(b);
     let qr = c.qr();
     let r_aug = qr.thin_R();
     let r: Vec<f64> = (0..k * k).map(|e| r_aug[(e / k, e % k)]).collect();
