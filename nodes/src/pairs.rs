@@ -685,13 +685,7 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
                     uf[l] = pair_u(rx, ry, rz, x[l], y[l], zf[l]);
                     ub[l] = pair_u(rx, ry, rz, x[l], y[l], zb[l]);
                 }
-                let chunk = Chunk {
-                    j0,
-                    uf: &uf,
-                    ub: &ub,
-                    kf: chunk_of(&src.kf, j0),
-                    kb: chunk_of(&src.kb, j0),
-                };
+                let chunk = Chunk { j0, uf: &uf, ub: &ub, kf: chunk_of(&src.kf, j0), kb: chunk_of(&src.kb, j0) };
                 also.chunk(&chunk);
                 let [off_f, off_b] = &mut cur.off;
                 let [add_f, add_b] = &mut cur.add;

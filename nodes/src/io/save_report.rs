@@ -948,7 +948,9 @@ fn render_section(profile: &Profile, spec: &Spec) -> Result<String, NodeError> {
         (0..lights.len()).map(|l| shared_scale(&renders.iter().map(|row| &row[l]).collect::<Vec<_>>())).collect();
     let uris: Vec<Vec<String>> = renders
         .par_iter()
-        .map(|row| row.par_iter().zip(&scales).map(|(image, &scale)| Picture::tone_mapped(image, scale).uri()).collect())
+        .map(|row| {
+            row.par_iter().zip(&scales).map(|(image, &scale)| Picture::tone_mapped(image, scale).uri()).collect()
+        })
         .collect::<Result<_, _>>()?;
     let mut out = String::new();
     for (s, row) in uris.iter().enumerate() {
@@ -1031,6 +1033,9 @@ const SECTIONS: [(&str, &str); 8] = [
     ("renders", "Renders"),
 ];
 
+/// Builds one section's HTML.
+type SectionBuilder<'a> = dyn Fn() -> Result<String, NodeError> + Sync + 'a;
+
 fn report(inp: &Inputs, spec: &Spec) -> Result<String, NodeError> {
     let size = inp.check()?;
     // One shrink factor for every picture at the input's resolution, so they line up.
@@ -1045,8 +1050,11 @@ fn report(inp: &Inputs, spec: &Spec) -> Result<String, NodeError> {
     let diagnostics = || Ok(record_html(inp.diagnostics, "diagnostics"));
     // The sections are independent (pictures to encode, plots to draw, spheres to render),
     // so they are built in parallel.
-    let builders: [(&(dyn Fn() -> Result<String, NodeError> + Sync), &str); 8] = [
-        (&|| input_section(inp, k), "The photograph, the object's matte O and the usable set I after highlight removal."),
+    let builders: [(&SectionBuilder, &str); 8] = [
+        (
+            &|| input_section(inp, k),
+            "The photograph, the object's matte O and the usable set I after highlight removal.",
+        ),
         (&|| geometry_section(inp, k), "The front surface the solver used."),
         (&|| light_section(inp, k), "Distant lights, as directions towards each light."),
         (&|| irradiance_section(inp, k), "Irradiance maps E and E_b of Eq. 2."),
