@@ -11,7 +11,8 @@
 //!   SIMD lanes ([`LaneBasis`]), plus the histogram when a projection is wanted.
 //!
 //! The histogram adds the weights of the channels of a [`WeightBasis`] (one for a single
-//! light) in f32 and expands them to RGB per bin in f64.
+//! light) in f32 and expands them to RGB per bin in f64. It visits the lit front and back
+//! points only ([`LitPoints`]); the other pairs add zero.
 //!
 //! The projection uses the per-receiver fine histogram (S0 = sum K, S1 = sum K r per bin)
 //! in the same pass: weight[h][k] += a_ih Ft_i/pi S0_ik and the centroid numerator with
@@ -29,7 +30,7 @@ use serde::Deserialize;
 
 use crate::pairs::{
     check_irradiance, check_surface, dispatch, mask_width_px, sweep, BinInfo, Binner, Chunk, Consumer, Kernel,
-    MomentScatter, Receivers, Sources, WeightBasis, LANES,
+    LitPoints, MomentScatter, Receivers, Sources, WeightBasis, LANES,
 };
 
 /// Largest number of basis functions accepted.
@@ -301,6 +302,8 @@ struct Setup<'a, E: LaneBasis> {
     ps: f64,
     src: &'a Sources,
     weights: &'a WeightBasis,
+    /// The lit points of `src`: the pairs the histogram visits.
+    points: &'a LitPoints,
     rec: &'a Receivers,
     binner: Binner,
     info: Vec<Option<BinInfo>>,
@@ -360,19 +363,18 @@ struct BlockJob<'a, 'b, E: LaneBasis, const R: usize, const S: usize> {
 }
 
 impl Histogram {
-    /// Sweep receiver (rx, ry, rz) through the moment histogram, plus `also`, and leave the
-    /// per-bin RGB moments in `moments` (and the histogram zeroed).
+    /// Sweep receiver (rx, ry, rz) through the moment histogram and leave the per-bin RGB
+    /// moments in `moments` (and the histogram zeroed).
     #[inline(always)]
-    fn sweep<C: Consumer, const R: usize, const S: usize>(
+    fn sweep<const R: usize, const S: usize>(
         &mut self,
         binner: Binner,
         weights: &WeightBasis,
-        src: &Sources,
+        points: &LitPoints,
         (rx, ry, rz): (f32, f32, f32),
-        mut also: C,
     ) {
-        let mut scatter = MomentScatter::<R, S>::new(binner, weights, &mut self.hist);
-        scatter.sweep(src, rx, ry, rz, &mut also);
+        let mut scatter = MomentScatter::<R, S>::new(binner, &mut self.hist);
+        scatter.sweep(points, rx, ry, rz);
         scatter.take_sums(&mut self.sums);
         let coef = weights.coef;
         for (out, slot) in self.moments.iter_mut().zip(self.sums.chunks_exact(S)) {
@@ -404,7 +406,7 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
             let at = (rx, ry, rz);
             match s.plan {
                 Plan::Moments => {
-                    w.histogram.sweep::<_, R, S>(s.binner, s.weights, s.src, at, ());
+                    w.histogram.sweep::<R, S>(s.binner, s.weights, s.points, at);
                     hist_rows(&s.basis, s.ps, &s.info, &w.histogram.moments, this);
                 }
                 Plan::Lanes => {
@@ -417,10 +419,9 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
                         vals: &mut w.vals,
                         acc: &mut w.acc,
                     };
+                    sweep(s.src, rx, ry, rz, &mut lr);
                     if s.projection {
-                        w.histogram.sweep::<_, R, S>(s.binner, s.weights, s.src, at, lr);
-                    } else {
-                        sweep(s.src, rx, ry, rz, &mut lr);
+                        w.histogram.sweep::<R, S>(s.binner, s.weights, s.points, at);
                     }
                     for (h, a) in w.acc.iter().enumerate() {
                         for c in 0..3 {
@@ -570,7 +571,9 @@ pub(crate) fn assemble<E: LaneBasis>(
     let binner = moment_binner(&basis, ps, projection, max_u);
     let info = binner.bin_info();
     let weights = WeightBasis::new(src);
-    let setup = Setup { plan, basis, ps, src, weights: &weights, rec, binner, info, projection, lanes };
+    let points = LitPoints::new(src, &weights);
+    let setup =
+        Setup { plan, basis, ps, src, weights: &weights, points: &points, rec, binner, info, projection, lanes };
     match weights.rank() {
         0 | 1 => assemble_with::<E, 1, 2>(&setup),
         2 => assemble_with::<E, 2, 4>(&setup),
