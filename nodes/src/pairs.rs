@@ -769,17 +769,27 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
     /// Per bin, the sums over copies of K_p and K_p r per basis channel p, in f64:
     /// `out[bin * S + 2 p]` and `out[bin * S + 2 p + 1]`. Leaves the histogram zeroed for
     /// the next sweep.
+    #[inline(always)]
     pub fn take_sums(&mut self, out: &mut Vec<f64>) {
         let n = self.bins * S;
         out.clear();
         out.resize(n, 0.0);
         let hist = &mut self.hist[..HIST_COPIES * n];
-        for (e, o) in out.iter_mut().enumerate() {
-            let mut sum = 0.0;
+        // Eight floats of every copy at a time, so the conversions and additions vectorise.
+        const W: usize = 8;
+        let whole = n / W * W;
+        for (e0, o) in (0..whole).step_by(W).zip(out.chunks_exact_mut(W)) {
+            let mut acc = [0f64; W];
             for copy in 0..HIST_COPIES {
-                sum += hist[copy * n + e] as f64;
+                let src: &[f32; W] = hist[copy * n + e0..][..W].try_into().expect("W floats");
+                for l in 0..W {
+                    acc[l] += src[l] as f64;
+                }
             }
-            *o = sum;
+            o.copy_from_slice(&acc);
+        }
+        for (e, o) in out.iter_mut().enumerate().skip(whole) {
+            *o = (0..HIST_COPIES).map(|copy| hist[copy * n + e] as f64).sum();
         }
         hist.fill(0.0);
     }

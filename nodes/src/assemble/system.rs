@@ -450,7 +450,9 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
     }
 }
 
-/// Rows from per-bin RGB moments: sum K B_h over the pairs of each bin, exactly.
+/// Rows from per-bin RGB moments: sum K B_h over the pairs of each bin, exactly. Inlined
+/// into the dispatched kernel, so it is compiled for its vector instructions.
+#[inline(always)]
 fn hist_rows(basis: &Basis, ps: f64, info: &[Option<BinInfo>], moments: &[[f64; 6]], row: &mut [f64]) {
     let m = basis.count;
     match basis.kind {
