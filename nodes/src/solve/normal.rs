@@ -149,10 +149,18 @@ pub(crate) struct NormalEquations {
 /// the kept columns.
 pub(crate) fn gram(a: &Matrix, kept: &[usize], b: Option<&[f64]>) -> (Vec<f64>, Vec<f64>) {
     let (n, k) = (a.rows, kept.len());
-    let full = MatRef::from_row_major_slice(&a.data, a.rows, a.cols);
-    let columns = Mat::from_fn(n, k, |i, p| full[(i, kept[p])]);
+    // The kept columns, row-major like A and read row by row (a column-major copy would
+    // stride through A once per column).
+    let copy: Vec<f64>;
+    let data = if kept.iter().copied().eq(0..a.cols) {
+        &a.data[..]
+    } else {
+        copy = (0..n).flat_map(|i| kept.iter().map(move |&j| a.data[i * a.cols + j])).collect();
+        &copy[..]
+    };
+    let columns = MatRef::from_row_major_slice(data, n, k);
     let mut product = Mat::<f64>::zeros(k, k);
-    matmul(product.as_mut(), Accum::Replace, columns.transpose(), columns.as_ref(), 1.0, Par::Seq);
+    matmul(product.as_mut(), Accum::Replace, columns.transpose(), columns, 1.0, Par::Seq);
     // The upper triangle mirrored, so G is exactly symmetric whatever the product's
     // summation order.
     let g = (0..k * k).map(|e| (e / k, e % k)).map(|(p, q)| product[(p.min(q), p.max(q))]).collect();
