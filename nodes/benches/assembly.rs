@@ -1,6 +1,6 @@
 //! Benchmarks of the pair kernel on the controlled capture's size: a 200 x 200 sphere of
-//! 0.14 mm pixels (about 16,000 object pixels, 2 x 16k x 16k pairs per pass), through the
-//! nodes as the engine runs them.
+//! 0.14 mm pixels (about 16,000 object pixels, 2 x 16k x 16k pairs per pass, of which the
+//! histogram kernels visit those with a lit point), through the nodes as the engine runs them.
 //!
 //! `cargo bench -p bssrdf-nodes --bench assembly -- --warm-up-time 1 --measurement-time 3`
 
@@ -9,6 +9,7 @@ mod common;
 use bssrdf_api::Value;
 use bssrdf_nodes::assemble::irradiance_maps::IrradianceMaps;
 use bssrdf_nodes::assemble::piecewise_constant_basis::PiecewiseConstantBasis;
+use bssrdf_nodes::pairs::{LitPoints, Sources, WeightBasis};
 use bssrdf_nodes::render::analytic_surface::AnalyticSurface;
 use bssrdf_nodes::render::dipole_profile::DipoleProfile;
 use bssrdf_nodes::render::known_light::KnownLight;
@@ -32,7 +33,14 @@ fn bench(c: &mut Criterion) {
     let Value::Mask(m) = matte else { panic!("matte is a mask") };
     let n = m.data.iter().filter(|&&x| x).count() as u64;
     let pairs = 2 * n * n;
-    eprintln!("{n} object pixels, {pairs} pairs per pass");
+    let (Value::Surface(surf), Value::Irradiance(irr)) = (surface, irradiance) else {
+        panic!("surface and irradiance")
+    };
+    let src = Sources::new(surf, irr);
+    let lit = LitPoints::new(&src, &WeightBasis::new(&src)).len as u64;
+    // Throughput counts all 2 n^2 pairs of Eq. 7; the histogram kernels visit n x lit of
+    // them (a pair with an unlit point adds zero).
+    eprintln!("{n} object pixels, {pairs} pairs per pass; {lit} lit points, so {} pairs visited", n * lit);
 
     let mut group = c.benchmark_group("pairs");
     group.throughput(Throughput::Elements(pairs));
