@@ -648,9 +648,9 @@ pub struct MomentScatter<'a, const R: usize, const S: usize> {
     bins: usize,
 }
 
-/// Slot offsets and addends of one side of a chunk, from its squared distances and weights.
+/// Slot offsets and addends of one chunk of points, from their squared distances and weights.
 #[inline(always)]
-fn stage_side<const R: usize, const S: usize, const CUT: bool>(
+fn stage_chunk<const R: usize, const S: usize, const CUT: bool>(
     binner: &Binner,
     copy: &[u32; LANES],
     u: &[f32; LANES],
@@ -741,7 +741,7 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
                         u[l] = pair_u(rx, ry, rz, x[l], y[l], z[l]);
                     }
                     let k: [[f32; LANES]; R] = std::array::from_fn(|p| chunk_of(weights[p], j0));
-                    stage_side::<R, S, CUT>(&binner, &copy, &u, &k, &mut cur.off[half], &mut cur.add[half]);
+                    stage_chunk::<R, S, CUT>(&binner, &copy, &u, &k, &mut cur.off[half], &mut cur.add[half]);
                 }
             }
             if n > 0 {

@@ -420,6 +420,8 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
                         acc: &mut w.acc,
                     };
                     sweep(s.src, rx, ry, rz, &mut lr);
+                    // The histogram's own pass over the lit points repeats the distances, a
+                    // small cost beside evaluating m functions per pair above.
                     if s.projection {
                         w.histogram.sweep::<R, S>(s.binner, s.weights, s.points, at);
                     }

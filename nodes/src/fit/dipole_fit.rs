@@ -315,6 +315,9 @@ impl Objective {
         if mk == 0 {
             return Err(profile_error("all raw weights are 0: the solver kept no basis function".into()));
         }
+        // The same A^T A as `solve::normal::gram`, kept as this loop: with gram's product the
+        // objective was built faster but the node measured 2-3x slower end to end, for a
+        // reason not found yet.
         let mut g = vec![0.0; mk * mk];
         for i in 0..a.rows {
             let row = a.row(i);
