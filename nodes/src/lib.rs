@@ -15,7 +15,8 @@
 //! - [`export`]: a fitted material for other renderers (pbrt-v4, Mitsuba 3, Blender, CSV).
 //!
 //! Shared code: [`optics`] (Fresnel, measured materials), [`pairs`] (the pair kernel over all
-//! object pixels that assembly and rendering share), [`imageio`] (image files), [`plot`].
+//! object pixels that assembly and rendering share), [`imageio`] (image files), [`plot`],
+//! [`vector_state`] (every call into faer goes through it).
 //!
 //! [`register_all`] is the one place that lists every kind; the engine calls it and knows
 //! no kind by name.
@@ -35,6 +36,7 @@ pub mod prepare;
 pub mod render;
 pub mod shape;
 pub mod solve;
+pub mod vector_state;
 
 /// Register every node kind of this crate.
 pub fn register_all(registry: &mut Registry) {

@@ -32,6 +32,7 @@ use crate::pairs::{
     check_irradiance, check_surface, dispatch, mask_width_px, sweep, BinInfo, Binner, Chunk, Consumer, Kernel,
     LitPoints, MomentScatter, Receivers, Sources, WeightBasis, LANES,
 };
+use crate::vector_state;
 
 /// Largest number of basis functions accepted.
 pub const MAX_COUNT: i64 = 200;
@@ -545,7 +546,7 @@ fn project_block(proj: &mut ProjAcc, s0: &[f64], s1: &[f64], rows: &[f64], count
         for (acc, moments) in [(&mut proj.w, s0), (&mut proj.c, s1)] {
             let dst = MatMut::from_row_major_slice_mut(&mut acc[c * m * bins..][..m * bins], m, bins);
             let rhs = MatRef::from_row_major_slice_with_stride(&moments[c * bins..], count, bins, 3 * bins);
-            matmul(dst, Accum::Add, a_t, rhs, 1.0, Par::Seq);
+            vector_state::faer(|| matmul(dst, Accum::Add, a_t, rhs, 1.0, Par::Seq));
         }
     }
 }

@@ -315,27 +315,7 @@ impl Objective {
         if mk == 0 {
             return Err(profile_error("all raw weights are 0: the solver kept no basis function".into()));
         }
-        // The same A^T A as `solve::normal::gram`, kept as this loop: with gram's product the
-        // objective was built faster but the node measured 2-3x slower end to end, for a
-        // reason not found yet.
-        let mut g = vec![0.0; mk * mk];
-        for i in 0..a.rows {
-            let row = a.row(i);
-            for (p, &hp) in kept.iter().enumerate() {
-                let ap = row[hp];
-                if ap == 0.0 {
-                    continue;
-                }
-                for (q, &hq) in kept.iter().enumerate().skip(p) {
-                    g[p * mk + q] += ap * row[hq];
-                }
-            }
-        }
-        for p in 0..mk {
-            for q in 0..p {
-                g[p * mk + q] = g[q * mk + p];
-            }
-        }
+        let (g, _) = crate::solve::normal::gram(a, &kept, None);
         let l = cholesky(&g, mk).ok_or_else(|| {
             system_error(
                 "A^T A over the columns with non-zero weights is singular (a basis function with a weight sees \

@@ -13,6 +13,8 @@ use faer::{Accum, Mat, MatRef, Par, Side};
 use rayon::prelude::*;
 use serde_json::{json, Map, Value as Json};
 
+use crate::vector_state;
+
 /// The input port of every solver.
 pub(crate) fn inputs() -> Vec<PortSpec> {
     vec![PortSpec::input("system", ValueType::System, "The assembled system A x = b of every channel.")]
@@ -160,7 +162,7 @@ pub(crate) fn gram(a: &Matrix, kept: &[usize], b: Option<&[f64]>) -> (Vec<f64>, 
     };
     let columns = MatRef::from_row_major_slice(data, n, k);
     let mut product = Mat::<f64>::zeros(k, k);
-    matmul(product.as_mut(), Accum::Replace, columns.transpose(), columns, 1.0, Par::Seq);
+    vector_state::faer(|| matmul(product.as_mut(), Accum::Replace, columns.transpose(), columns, 1.0, Par::Seq));
     // The upper triangle mirrored, so G is exactly symmetric whatever the product's
     // summation order.
     let g = (0..k * k).map(|e| (e / k, e % k)).map(|(p, q)| product[(p.min(q), p.max(q))]).collect();
@@ -168,7 +170,7 @@ pub(crate) fn gram(a: &Matrix, kept: &[usize], b: Option<&[f64]>) -> (Vec<f64>, 
         Some(b) => {
             let mut rhs = Mat::<f64>::zeros(k, 1);
             let b = MatRef::from_column_major_slice(b, n, 1);
-            matmul(rhs.as_mut(), Accum::Replace, columns.transpose(), b, 1.0, Par::Seq);
+            vector_state::faer(|| matmul(rhs.as_mut(), Accum::Replace, columns.transpose(), b, 1.0, Par::Seq));
             (0..k).map(|p| rhs[(p, 0)]).collect()
         }
         None => vec![],
@@ -219,7 +221,7 @@ impl NormalEquations {
 /// definite in floating point (or the eigenvalues cannot be computed).
 pub(crate) fn condition_number(k: usize, g: &[f64]) -> f64 {
     let m = Mat::<f64>::from_fn(k, k, |i, j| g[i * k + j]);
-    match m.self_adjoint_eigenvalues(Side::Lower) {
+    match vector_state::faer(|| m.self_adjoint_eigenvalues(Side::Lower)) {
         Ok(ev) if !ev.is_empty() => {
             let lo = ev.iter().copied().fold(f64::INFINITY, f64::min);
             let hi = ev.iter().copied().fold(f64::NEG_INFINITY, f64::max);
