@@ -1,7 +1,10 @@
 //! `dense_solve`: a direct alternative to `qmr_solve` with the same ports and diagnostics.
-//! After the same column dropping, the least-squares problem `min ||A x - b||` is solved on
-//! A itself (column-scaled to unit column norms), either unconstrained with a Householder QR
-//! or with non-negative weights by the Lawson–Hanson active-set method.
+//! After the same column dropping, the least-squares problem `min ||A x - b||` (A's kept
+//! columns scaled to unit norm) is reduced to k x k, `min ||R y - q||` with R^T R = A^T A, and
+//! solved there: unconstrained by back substitution, or with non-negative (and, for
+//! "monotone", non-increasing) weights by the Lawson–Hanson active-set method. R comes from
+//! the normal equations by Cholesky when the columns are clearly independent, else from a
+//! Householder QR of [A | b].
 
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{LinearSystem, Node, NodeError, ParamSpec, Params, PortSpec, RunContext};
@@ -12,6 +15,7 @@ use serde_json::json;
 
 use super::normal::{self, norm, ChannelProblem, ChannelSolution};
 use super::qmr_solve::check_drop_tolerance;
+use crate::vector_state;
 
 pub struct DenseSolve;
 
@@ -36,13 +40,13 @@ impl P {
 }
 
 /// The kept columns of A divided by their norms, in `rows` rows (zero rows beyond A's,
-/// which change no least-squares problem), with b appended as a last column if `with_b`.
-fn scaled_matrix(problem: &ChannelProblem, rows: usize, with_b: bool) -> Mat<f64> {
+/// which change no least-squares problem), with b appended as a last column.
+fn scaled_matrix(problem: &ChannelProblem, rows: usize) -> Mat<f64> {
     let kept = &problem.columns.kept;
     let k = kept.len();
     let inv: Vec<f64> = kept.iter().map(|&j| 1.0 / problem.columns.norms[j]).collect();
     let (a, b) = (problem.a, problem.b);
-    Mat::from_fn(rows, k + with_b as usize, |i, p| {
+    Mat::from_fn(rows, k + 1, |i, p| {
         if i >= a.rows {
             0.0
         } else if p < k {
@@ -58,19 +62,89 @@ fn unscale(problem: &ChannelProblem, y: impl Iterator<Item = f64>) -> Vec<f64> {
     y.zip(&problem.columns.kept).map(|(y, &j)| y / problem.columns.norms[j]).collect()
 }
 
-/// Plain Householder QR cannot solve a rank-deficient problem: a negligible diagonal entry
-/// of R marks a column that depends on the ones before it.
-fn check_rank(problem: &ChannelProblem, r: MatRef<'_, f64>, k: usize) -> Result<(), String> {
-    let diag: Vec<f64> = (0..k).map(|p| r[(p, p)].abs()).collect();
-    let largest = diag.iter().copied().fold(0.0, f64::max);
-    let threshold = largest * f64::EPSILON * problem.a.rows.max(k) as f64;
-    match diag.iter().position(|d| d.is_nan() || *d <= threshold) {
-        None => Ok(()),
-        Some(p) => Err(format!(
-            "A is rank-deficient: basis function {} is a linear combination of the others (|R[{p}, {p}]| = {:.1e}); \
-             try fewer basis functions (basis.count) or --swap solve=qmr_solve",
-            problem.columns.kept[p], diag[p]
-        )),
+/// Smallest Cholesky pivot r_pp accepted on the unit-norm columns (the distance of column p
+/// from the span of the columns before it): above it, squaring the condition number in the
+/// Gram matrix costs fewer than about eight of the sixteen digits.
+const GRAM_MIN_PIVOT: f64 = 1e-3;
+
+/// The least-squares problem of a channel reduced to k unknowns: with A_s the kept columns of
+/// A scaled to unit norm and R (k x k upper triangular, row-major) and q such that
+/// R^T R = A_s^T A_s and R^T q = A_s^T b, `||A_s y - b||^2 = ||R y - q||^2 + const`, so every
+/// method solves a k x k problem.
+struct Reduced {
+    k: usize,
+    r: Vec<f64>,
+    q: Vec<f64>,
+}
+
+impl Reduced {
+    /// From the normal equations the solve already formed, by Cholesky: no further pass over
+    /// the n rows. When the columns are too close to dependent for that (a pivot below
+    /// [`GRAM_MIN_PIVOT`]), from a Householder QR of [A_s | b] instead, which keeps the
+    /// precision but is much slower on a tall matrix (faer runs it at about 2 GFLOP/s).
+    fn new(problem: &ChannelProblem) -> Reduced {
+        Reduced::by_cholesky(problem).unwrap_or_else(|| {
+            tracing::debug!("dense_solve: columns close to dependent; reducing by Householder QR");
+            Reduced::by_qr(problem)
+        })
+    }
+
+    fn by_cholesky(problem: &ChannelProblem) -> Option<Reduced> {
+        let k = problem.columns.kept.len();
+        let scale: Vec<f64> = problem.columns.kept.iter().map(|&j| 1.0 / problem.columns.norms[j]).collect();
+        let (g, c) = (&problem.normal.g, &problem.normal.c);
+        let mut r = vec![0.0; k * k];
+        for p in 0..k {
+            for j in p..k {
+                let dot: f64 = (0..p).map(|i| r[i * k + p] * r[i * k + j]).sum();
+                let v = g[p * k + j] * scale[p] * scale[j] - dot;
+                if j == p {
+                    if !(v >= GRAM_MIN_PIVOT * GRAM_MIN_PIVOT) {
+                        return None;
+                    }
+                    r[p * k + p] = v.sqrt();
+                } else {
+                    r[p * k + j] = v / r[p * k + p];
+                }
+            }
+        }
+        // Forward substitution R^T q = A_s^T b.
+        let mut q = vec![0.0; k];
+        for p in 0..k {
+            let dot: f64 = (0..p).map(|i| r[i * k + p] * q[i]).sum();
+            q[p] = (c[p] * scale[p] - dot) / r[p * k + p];
+        }
+        Some(Reduced { k, r, q })
+    }
+
+    fn by_qr(problem: &ChannelProblem) -> Reduced {
+        let k = problem.columns.kept.len();
+        // At least k + 1 rows, so that R is (k + 1) x (k + 1) with q in its last column.
+        let m = scaled_matrix(problem, problem.a.rows.max(k + 1));
+        let qr = vector_state::faer(|| m.qr());
+        let r_aug = qr.thin_R();
+        Reduced {
+            k,
+            r: (0..k * k).map(|e| r_aug[(e / k, e % k)]).collect(),
+            q: (0..k).map(|i| r_aug[(i, k)]).collect(),
+        }
+    }
+
+    /// Plain least squares cannot solve a rank-deficient problem: a negligible diagonal entry
+    /// of R marks a column that depends on the ones before it.
+    fn check_rank(&self, problem: &ChannelProblem) -> Result<(), String> {
+        let k = self.k;
+        let diag: Vec<f64> = (0..k).map(|p| self.r[p * k + p].abs()).collect();
+        let largest = diag.iter().copied().fold(0.0, f64::max);
+        let threshold = largest * f64::EPSILON * problem.a.rows.max(k) as f64;
+        match diag.iter().position(|d| d.is_nan() || *d <= threshold) {
+            None => Ok(()),
+            Some(p) => Err(format!(
+                "A is rank-deficient: basis function {} is a linear combination of the others (|R[{p}, {p}]| = \
+                 {:.1e}); try fewer basis functions (basis.count) or --swap solve=qmr_solve",
+                problem.columns.kept[p], diag[p]
+            )),
+        }
     }
 }
 
@@ -82,12 +156,16 @@ fn solve_qr(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
              functions (basis.count) or a larger usable set"
         ));
     }
-    let a = scaled_matrix(problem, n, false);
-    let qr = a.qr();
-    check_rank(problem, qr.thin_R(), k)?;
-    let b = Mat::<f64>::from_fn(n, 1, |i, _| problem.b[i]);
-    let y = qr.solve_lstsq(&b);
-    let weights = unscale(problem, (0..k).map(|p| y[(p, 0)]));
+    let reduced = Reduced::new(problem);
+    reduced.check_rank(problem)?;
+    // Back substitution R y = q.
+    let (r, q) = (&reduced.r, &reduced.q);
+    let mut y = vec![0.0; k];
+    for p in (0..k).rev() {
+        let dot: f64 = (p + 1..k).map(|j| r[p * k + j] * y[j]).sum();
+        y[p] = (q[p] - dot) / r[p * k + p];
+    }
+    let weights = unscale(problem, y.into_iter());
     let residual = problem.normal.relative_residual(&weights);
     Ok(ChannelSolution { weights, iterations: 1, residual })
 }
@@ -97,7 +175,7 @@ fn passive_least_squares(r: &[f64], q: &[f64], k: usize, passive: &[bool]) -> Ve
     let cols: Vec<usize> = (0..k).filter(|&j| passive[j]).collect();
     let m = Mat::<f64>::from_fn(k, cols.len(), |i, p| r[i * k + cols[p]]);
     let rhs = Mat::<f64>::from_fn(k, 1, |i, _| q[i]);
-    let sol = m.qr().solve_lstsq(&rhs);
+    let sol = vector_state::faer(|| m.qr().solve_lstsq(&rhs));
     let mut s = vec![0.0; k];
     for (p, &j) in cols.iter().enumerate() {
         s[j] = sol[(p, 0)];
@@ -105,8 +183,8 @@ fn passive_least_squares(r: &[f64], q: &[f64], k: usize, passive: &[bool]) -> Ve
     s
 }
 
-/// Lawson–Hanson non-negative least squares `min ||R x - q||, x >= 0` for a k x k (upper
-/// triangular, row-major) R. Returns the solution and the number of passive-set least-squares
+/// Lawson–Hanson non-negative least squares `min ||R x - q||, x >= 0` for a k x k (row-major)
+/// R. Returns the solution and the number of passive-set least-squares
 /// solves.
 pub(crate) fn lawson_hanson(r: &[f64], q: &[f64], k: usize) -> Result<(Vec<f64>, usize), String> {
     let mut x = vec![0.0; k];
@@ -178,15 +256,8 @@ pub(crate) fn lawson_hanson(r: &[f64], q: &[f64], k: usize) -> Result<(Vec<f64>,
 }
 
 fn solve_nnls(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
-    let k = problem.columns.kept.len();
-    // The QR of [A | b] reduces every passive-set problem to k x k: with
-    // R_aug = [[R, q], [0, rho]], ||A s - b||^2 = ||R s - q||^2 + rho^2.
-    let aug = scaled_matrix(problem, problem.a.rows.max(k + 1), true);
-    let qr = aug.qr();
-    let r_aug = qr.thin_R();
-    let r: Vec<f64> = (0..k * k).map(|e| r_aug[(e / k, e % k)]).collect();
-    let q: Vec<f64> = (0..k).map(|i| r_aug[(i, k)]).collect();
-    let (y, iterations) = lawson_hanson(&r, &q, k)?;
+    let reduced = Reduced::new(problem);
+    let (y, iterations) = lawson_hanson(&reduced.r, &reduced.q, reduced.k)?;
     let weights = unscale(problem, y.into_iter());
     let residual = problem.normal.relative_residual(&weights);
     Ok(ChannelSolution { weights, iterations, residual })
@@ -194,40 +265,36 @@ fn solve_nnls(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
 
 /// Least squares over non-negative, non-increasing weights (in the order of the kept
 /// columns): with x_p = sum_{q >= p} u_q and u >= 0, A x = C u where column q of C is the sum
-/// of A's columns up to q, so the constrained problem is an NNLS in u.
+/// of A's columns up to q, so the constrained problem is an NNLS in u. It is solved on the
+/// reduced problem: R D x = R_C u with D the column norms and column q of R_C the sum of
+/// R's columns up to q, each times its norm.
 fn solve_monotone(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
-    let kept = &problem.columns.kept;
-    let k = kept.len();
-    let (a, b) = (problem.a, problem.b);
-    let rows = a.rows.max(k + 1);
-    let mut c = Mat::<f64>::zeros(rows, k + 1);
-    // Column by column (the matrix is column-major): column q is column q - 1 plus A's.
-    let mut cumulative = vec![0.0; a.rows];
-    let mut norms = Vec::with_capacity(k);
-    for (q, &j) in kept.iter().enumerate() {
+    let reduced = Reduced::new(problem);
+    let k = reduced.k;
+    let norms: Vec<f64> = problem.columns.kept.iter().map(|&j| problem.columns.norms[j]).collect();
+    let mut rc = vec![0.0; k * k];
+    let mut cumulative = vec![0.0; k];
+    let mut scale = Vec::with_capacity(k);
+    for q in 0..k {
         for (i, s) in cumulative.iter_mut().enumerate() {
-            *s += a.data[i * a.cols + j];
+            *s += reduced.r[i * k + q] * norms[q];
         }
-        // Unit columns, as for the other methods: the cumulative sums grow with q.
+        // Unit columns, as for the other methods: the cumulative sums grow with q. R is an
+        // isometry on A's columns, so this is the norm of C's column q.
         let n = cumulative.iter().map(|v| v * v).sum::<f64>().sqrt();
         if !(n > 0.0 && n.is_finite()) {
             return Err(format!("cumulative column {q} of A has norm {n}; the system has no signal"));
         }
-        for (out, s) in c.col_as_slice_mut(q).iter_mut().zip(&cumulative) {
-            *out = s / n;
+        for (i, s) in cumulative.iter().enumerate() {
+            rc[i * k + q] = s / n;
         }
-        norms.push(n);
+        scale.push(n);
     }
-    c.col_as_slice_mut(k)[..a.rows].copy_from_slice(b);
-    let qr = c.qr();
-    let r_aug = qr.thin_R();
-    let r: Vec<f64> = (0..k * k).map(|e| r_aug[(e / k, e % k)]).collect();
-    let q: Vec<f64> = (0..k).map(|i| r_aug[(i, k)]).collect();
-    let (y, iterations) = lawson_hanson(&r, &q, k)?;
+    let (y, iterations) = lawson_hanson(&rc, &reduced.q, k)?;
     let mut weights = vec![0.0; k];
     let mut suffix = 0.0;
     for p in (0..k).rev() {
-        suffix += y[p] / norms[p];
+        suffix += y[p] / scale[p];
         weights[p] = suffix;
     }
     let residual = problem.normal.relative_residual(&weights);
@@ -242,8 +309,9 @@ impl Node for DenseSolve {
     fn doc(&self) -> &'static str {
         "Solves the assembled system per channel directly, as a reference for qmr_solve with the same outputs: \
          columns of A with a norm below drop_tolerance times the largest are dropped (weight 0), the rest are \
-         scaled to unit norm and min ||A x - b|| is solved either unconstrained by Householder QR (method \"qr\", \
-         which refuses a rank-deficient A), with x >= 0 by the Lawson-Hanson active-set method (method \
+         scaled to unit norm and min ||A x - b|| is reduced to k unknowns (R^T R = A^T A, by Cholesky of the \
+         normal equations, or by Householder QR when columns are close to dependent) and solved either \
+         unconstrained (method \"qr\", which refuses a rank-deficient A), with x >= 0 by the Lawson-Hanson active-set method (method \
          \"nnls\", meant for the few tens of basis functions of a profile), or with x non-negative and \
          non-increasing in basis order (method \"monotone\": the best profile of that shape in the image's own \
          least-squares sense, an NNLS in the differences of x). The diagnostics record reports the \
@@ -252,7 +320,7 @@ impl Node for DenseSolve {
     }
 
     fn version(&self) -> u32 {
-        1
+        2
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
