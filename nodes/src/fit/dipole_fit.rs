@@ -75,7 +75,7 @@ impl Node for DipoleFit {
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
