@@ -277,12 +277,14 @@ impl ProjAcc {
     }
 }
 
-/// The f32 histogram of [`MomentScatter`], its copies summed in f64, and per bin
-/// `[S0 r, g, b, S1 r, g, b]` (r in pixels).
+/// The f32 histogram of [`MomentScatter`] and its copies summed in f64: per bin and weight
+/// basis channel p, S0 = sum K_p at `sums[bin * S + 2 p]` and S1 = sum K_p r (r in pixels)
+/// next to it. Everything per RGB channel is formed from these with the basis's `coef`.
 struct Histogram {
     hist: Vec<f32>,
     sums: Vec<f64>,
-    moments: Vec<[f64; 6]>,
+    /// Rows in weight basis channels, `[p][h]`, before they are expanded to RGB.
+    basis_rows: Vec<f64>,
 }
 
 /// Scratch of one worker, reused across blocks.
@@ -308,6 +310,9 @@ struct Setup<'a, E: LaneBasis> {
     rec: &'a Receivers,
     binner: Binner,
     info: Vec<Option<BinInfo>>,
+    /// Per bin, the basis cell its pairs fall in ([`BinInfo::coarse`]), or [`NO_CELL`] for
+    /// bins no pair reaches and pairs beyond the basis: the only part of `info` the rows use.
+    cells: Vec<u32>,
     projection: bool,
     lanes: &'a E,
 }
@@ -364,30 +369,13 @@ struct BlockJob<'a, 'b, E: LaneBasis, const R: usize, const S: usize> {
 }
 
 impl Histogram {
-    /// Sweep receiver (rx, ry, rz) through the moment histogram and leave the per-bin RGB
-    /// moments in `moments` (and the histogram zeroed).
+    /// Sweep receiver (rx, ry, rz) through the moment histogram and leave the per-bin sums
+    /// in `sums` (and the histogram zeroed).
     #[inline(always)]
-    fn sweep<const R: usize, const S: usize>(
-        &mut self,
-        binner: Binner,
-        weights: &WeightBasis,
-        points: &LitPoints,
-        (rx, ry, rz): (f32, f32, f32),
-    ) {
+    fn sweep<const R: usize, const S: usize>(&mut self, binner: Binner, points: &LitPoints, at: (f32, f32, f32)) {
         let mut scatter = MomentScatter::<R, S>::new(binner, &mut self.hist);
-        scatter.sweep(points, rx, ry, rz);
+        scatter.sweep(points, at.0, at.1, at.2);
         scatter.take_sums(&mut self.sums);
-        let coef = weights.coef;
-        for (out, slot) in self.moments.iter_mut().zip(self.sums.chunks_exact(S)) {
-            let mut m = [0f64; 6];
-            for c in 0..3 {
-                for p in 0..R {
-                    m[c] += coef[c][p] * slot[2 * p];
-                    m[3 + c] += coef[c][p] * slot[2 * p + 1];
-                }
-            }
-            *out = m;
-        }
     }
 }
 
@@ -407,8 +395,14 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
             let at = (rx, ry, rz);
             match s.plan {
                 Plan::Moments => {
-                    w.histogram.sweep::<R, S>(s.binner, s.weights, s.points, at);
-                    hist_rows(&s.basis, s.ps, &s.info, &w.histogram.moments, this);
+                    w.histogram.sweep::<R, S>(s.binner, s.points, at);
+                    let h = &mut w.histogram;
+                    hist_rows::<R, S>(&s.basis, s.ps, &s.cells, &h.sums, &mut h.basis_rows);
+                    for c in 0..3 {
+                        for (cell, out) in this[c * m..(c + 1) * m].iter_mut().enumerate() {
+                            *out = (0..R).map(|p| s.weights.coef[c][p] * h.basis_rows[p * m + cell]).sum();
+                        }
+                    }
                 }
                 Plan::Lanes => {
                     w.acc.iter_mut().for_each(|a| *a = [[0.0; LANES]; 3]);
@@ -424,7 +418,7 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
                     // The histogram's own pass over the lit points repeats the distances, a
                     // small cost beside evaluating m functions per pair above.
                     if s.projection {
-                        w.histogram.sweep::<R, S>(s.binner, s.weights, s.points, at);
+                        w.histogram.sweep::<R, S>(s.binner, s.points, at);
                     }
                     for (h, a) in w.acc.iter().enumerate() {
                         for c in 0..3 {
@@ -438,10 +432,19 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
                 let w = &mut *self.worker;
                 let s0 = &mut w.s0[b * 3 * bins..(b + 1) * 3 * bins];
                 let s1 = &mut w.s1[b * 3 * bins..(b + 1) * 3 * bins];
-                for (k, bin) in w.histogram.moments.iter().enumerate().take(bins) {
-                    for c in 0..3 {
-                        s0[c * bins + k] = ft * bin[c];
-                        s1[c * bins + k] = ft * s.ps * bin[3 + c];
+                let sums = &w.histogram.sums;
+                // Only the channels whose projection is formed (see `projected_channels`).
+                for &c in projected_channels(s.weights) {
+                    let coef = s.weights.coef[c];
+                    let (s0, s1) = (&mut s0[c * bins..][..bins], &mut s1[c * bins..][..bins]);
+                    for (k, slot) in sums.chunks_exact(S).enumerate().take(bins) {
+                        let (mut k0, mut k1) = (0.0, 0.0);
+                        for p in 0..R {
+                            k0 += coef[p] * slot[2 * p];
+                            k1 += coef[p] * slot[2 * p + 1];
+                        }
+                        s0[k] = ft * k0;
+                        s1[k] = ft * s.ps * k1;
                     }
                 }
             }
@@ -453,49 +456,53 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
     }
 }
 
-/// Rows from per-bin RGB moments: sum K B_h over the pairs of each bin, exactly. Inlined
-/// into the dispatched kernel, so it is compiled for its vector instructions.
+/// The cell of a bin that no pair reaches or whose pairs lie beyond the basis.
+const NO_CELL: u32 = u32::MAX;
+
+/// Rows in weight basis channels (`out[p * m + h]`) from the per-bin sums: sum K_p B_h over
+/// the pairs of each bin, exactly. Inlined into the dispatched kernel, so it is compiled for
+/// its vector instructions.
 #[inline(always)]
-fn hist_rows(basis: &Basis, ps: f64, info: &[Option<BinInfo>], moments: &[[f64; 6]], row: &mut [f64]) {
+fn hist_rows<const R: usize, const S: usize>(basis: &Basis, ps: f64, cells: &[u32], sums: &[f64], out: &mut [f64]) {
     let m = basis.count;
+    out.fill(0.0);
+    let bins = sums.chunks_exact(S).zip(cells).filter(|(_, &cell)| cell != NO_CELL);
     match basis.kind {
         BasisKind::PiecewiseConstant => {
-            for (bin, bi) in moments.iter().zip(info) {
-                if let Some(bi) = bi {
-                    if bi.coarse < m {
-                        for c in 0..3 {
-                            row[c * m + bi.coarse] += bin[c];
-                        }
-                    }
+            for (slot, &cell) in bins {
+                for p in 0..R {
+                    out[p * m + cell as usize] += slot[2 * p];
                 }
             }
         }
         BasisKind::PiecewiseLinear => {
             let r_px = basis.radius / ps;
-            for (bin, bi) in moments.iter().zip(info) {
-                let Some(bi) = bi else { continue };
-                let cell = bi.coarse;
-                if cell >= m {
-                    continue;
-                }
-                for c in 0..3 {
-                    let (s0, s1) = (bin[c], bin[3 + c]);
+            // On cell h, t = r / step and B_h = h + 1 - t, B_{h+1} = t - h.
+            let inv_step = if m > 1 { (m - 1) as f64 / r_px } else { 0.0 };
+            for (slot, &cell) in bins {
+                let cell = cell as usize;
+                for p in 0..R {
+                    let (s0, s1) = (slot[2 * p], slot[2 * p + 1]);
+                    let row = &mut out[p * m..(p + 1) * m];
                     if m == 1 {
-                        row[c] += s0 - s1 / r_px;
+                        row[0] += s0 - s1 / r_px;
                         continue;
                     }
-                    // On cell h, t = r / step and B_h = h + 1 - t, B_{h+1} = t - h.
-                    let inv_step = (m - 1) as f64 / r_px;
                     let h = cell as f64;
-                    row[c * m + cell] += (h + 1.0) * s0 - s1 * inv_step;
+                    row[cell] += (h + 1.0) * s0 - s1 * inv_step;
                     if cell + 1 < m {
-                        row[c * m + cell + 1] += s1 * inv_step - h * s0;
+                        row[cell + 1] += s1 * inv_step - h * s0;
                     }
                 }
             }
         }
         _ => unreachable!("smooth bases are evaluated per pair"),
     }
+}
+
+/// Per bin, its basis cell or [`NO_CELL`] (see [`Setup::cells`]).
+fn bin_cells(info: &[Option<BinInfo>], m: usize) -> Vec<u32> {
+    info.iter().map(|bi| bi.filter(|bi| bi.coarse < m).map_or(NO_CELL, |bi| bi.coarse as u32)).collect()
 }
 
 /// The channels whose projection is formed by products: with one weight channel, every
@@ -510,13 +517,19 @@ fn projected_channels(weights: &WeightBasis) -> &'static [usize] {
     }
 }
 
-/// Fill the channels [`projected_channels`] left out from the one that was formed.
+/// Fill the channels [`projected_channels`] left out from the one that was formed: the
+/// products scale by coef^2 (rows and moments each carry coef), the sums over receivers by
+/// coef.
 fn scale_single_channel(acc: &mut ProjAcc, weights: &WeightBasis, m: usize, bins: usize) {
     let [basis] = weights.channels.as_slice() else { return };
-    let n = m * bins;
     for c in (0..3).filter(|c| c != basis) {
-        let f = weights.coef[c][0] * weights.coef[c][0];
-        for v in [&mut acc.w, &mut acc.c] {
+        let f = weights.coef[c][0];
+        for (v, n, f) in [
+            (&mut acc.w, m * bins, f * f),
+            (&mut acc.c, m * bins, f * f),
+            (&mut acc.t0, bins, f),
+            (&mut acc.t1, bins, f),
+        ] {
             let (from, to) = (basis * n, c * n);
             for k in 0..n {
                 v[to + k] = f * v[from + k];
@@ -529,7 +542,7 @@ fn scale_single_channel(acc: &mut ProjAcc, weights: &WeightBasis, m: usize, bins
 /// accumulator's channels (the sums over receivers for every channel).
 fn project_block(proj: &mut ProjAcc, s0: &[f64], s1: &[f64], rows: &[f64], count: usize, m: usize, bins: usize) {
     for b in 0..count {
-        for c in 0..3 {
+        for &c in proj.chans {
             let (src0, src1) = (&s0[(b * 3 + c) * bins..][..bins], &s1[(b * 3 + c) * bins..][..bins]);
             for (t, v) in proj.t0[c * bins..][..bins].iter_mut().zip(src0) {
                 *t += v;
@@ -575,10 +588,11 @@ pub(crate) fn assemble<E: LaneBasis>(
     let ps = surface.pixel_size;
     let binner = moment_binner(&basis, ps, projection, max_u);
     let info = binner.bin_info();
+    let cells = bin_cells(&info, basis.count);
     let weights = WeightBasis::new(src);
     let points = LitPoints::new(src, &weights);
     let setup =
-        Setup { plan, basis, ps, src, weights: &weights, points: &points, rec, binner, info, projection, lanes };
+        Setup { plan, basis, ps, src, weights: &weights, points: &points, rec, binner, info, cells, projection, lanes };
     match weights.rank() {
         0 | 1 => assemble_with::<E, 1, 2>(&setup),
         2 => assemble_with::<E, 2, 4>(&setup),
@@ -596,7 +610,7 @@ fn assemble_with<E: LaneBasis, const R: usize, const S: usize>(setup: &Setup<E>)
         histogram: Histogram {
             hist: if histogram { vec![0.0; MomentScatter::<R, S>::len(bins)] } else { vec![] },
             sums: vec![],
-            moments: if histogram { vec![[0.0; 6]; bins] } else { vec![] },
+            basis_rows: vec![0.0; R * m],
         },
         vals: if matches!(plan, Plan::Lanes) { vec![[0.0; LANES]; m] } else { vec![] },
         acc: if matches!(plan, Plan::Lanes) { vec![[[0.0; LANES]; 3]; m] } else { vec![] },

@@ -99,7 +99,8 @@ impl Reduced {
                 let dot: f64 = (0..p).map(|i| r[i * k + p] * r[i * k + j]).sum();
                 let v = g[p * k + j] * scale[p] * scale[j] - dot;
                 if j == p {
-                    if !(v >= GRAM_MIN_PIVOT * GRAM_MIN_PIVOT) {
+                    // Also refuses NaN.
+                    if v.is_nan() || v < GRAM_MIN_PIVOT * GRAM_MIN_PIVOT {
                         return None;
                     }
                     r[p * k + p] = v.sqrt();
