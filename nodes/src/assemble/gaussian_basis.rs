@@ -99,7 +99,7 @@ impl Node for GaussianBasis {
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     assembly_node_methods!(BasisKind::Gaussian, GaussianLanes::new);

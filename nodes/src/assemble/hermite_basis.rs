@@ -63,7 +63,7 @@ impl Node for HermiteBasis {
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     assembly_node_methods!(BasisKind::Hermite, HermiteLanes::new);

@@ -60,7 +60,7 @@ impl Node for LegendreBasis {
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     assembly_node_methods!(BasisKind::Legendre, LegendreLanes::new);

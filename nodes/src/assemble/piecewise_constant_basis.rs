@@ -23,7 +23,7 @@ impl Node for PiecewiseConstantBasis {
     }
 
     fn version(&self) -> u32 {
-        3
+        4
     }
 
     assembly_node_methods!(BasisKind::PiecewiseConstant, |_| NoLanes);

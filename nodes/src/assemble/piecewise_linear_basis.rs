@@ -22,7 +22,7 @@ impl Node for PiecewiseLinearBasis {
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     assembly_node_methods!(BasisKind::PiecewiseLinear, |_| NoLanes);
