@@ -255,3 +255,35 @@ fn table_1_ordering_piecewise_constant_is_best_conditioned_gaussians_and_hermite
     }
     assert!(std::fs::read_to_string(tmp.path().join("sweep.md")).unwrap().contains("| variant |"));
 }
+
+#[test]
+fn every_basis_and_solver_swap_runs_the_controlled_graph_to_a_dipole() {
+    // `--swap basis=...` and `--swap solve=...` must work: the smooth bases give a numerically
+    // singular A^T A, which the dipole fit has to take as well as the solvers do.
+    let tmp = tempfile::tempdir().unwrap();
+    let session = session();
+    let bases =
+        ["piecewise_constant_basis", "piecewise_linear_basis", "gaussian_basis", "hermite_basis", "legendre_basis"];
+    let axes = [
+        bssrdf::sweep::Axis::swap_each(&format!("basis={}", bases.join(","))).unwrap(),
+        bssrdf::sweep::Axis::swap_each("solve=qmr_solve,dense_solve").unwrap(),
+    ];
+    let request = session.request(repo().join("graphs/controlled.ron"), &[], &[]);
+    let config = RunConfig { cache_dir: Some(tmp.path().join("cache")), ..Default::default() };
+    let rows = bssrdf::sweep::sweep(&session, &request, &axes, &config, tmp.path(), None).unwrap();
+    assert_eq!(rows.len(), 10);
+    let mut failures = vec![];
+    for row in &rows {
+        let albedo: Vec<f64> = ["r", "g", "b"]
+            .iter()
+            .filter_map(|c| row.fields.get(&format!("dipole.reduced_albedo.{c}")).and_then(|v| v.parse().ok()))
+            .collect();
+        eprintln!("{}: {:?}, albedo {albedo:?}", row.variant, row.fields.get("status"));
+        if row.fields.get("status").map(String::as_str) != Some("ok") {
+            failures.push(format!("{}: {:?}", row.variant, row.fields.get("error")));
+        } else if albedo.len() != 3 || !albedo.iter().all(|a| (0.0..=1.0).contains(a)) {
+            failures.push(format!("{}: reduced albedo {albedo:?}", row.variant));
+        }
+    }
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}

@@ -75,7 +75,7 @@ impl Node for DipoleFit {
     }
 
     fn version(&self) -> u32 {
-        3
+        4
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -268,6 +268,11 @@ struct Objective {
     free_scale: bool,
 }
 
+/// The ridge added to A^T A, relative to its largest diagonal entry, for the projection
+/// metric: far above the rounding of a Gram matrix (about k * 1e-16), far below the
+/// spread a usable basis has (the piecewise-constant one: about 1e-6).
+const GRAM_RIDGE: f64 = 1e-12;
+
 /// Log-spaced interpolation nodes for the projection route.
 const PROJECTION_NODES: usize = 256;
 /// Sample points of the curve route.
@@ -316,15 +321,26 @@ impl Objective {
             return Err(profile_error("all raw weights are 0: the solver kept no basis function".into()));
         }
         let (g, _) = crate::solve::normal::gram(a, &kept, None);
-        let l = cholesky(&g, mk).ok_or_else(|| {
+        // The metric is (G + ridge I)^-1: the smooth bases give a G that is singular to
+        // rounding (condition numbers of 1e12 and more, Table 1), and the ridge keeps its
+        // Cholesky factor defined while capping the weight of the directions only rounding
+        // fills; next to G's own error it changes nothing for a well-posed basis.
+        let ridge = GRAM_RIDGE * (0..mk).map(|p| g[p * mk + p]).fold(0.0, f64::max);
+        let mut g_ridge = g.clone();
+        (0..mk).for_each(|p| g_ridge[p * mk + p] += ridge);
+        let l = cholesky(&g_ridge, mk).ok_or_else(|| {
             system_error(
-                "A^T A over the columns with non-zero weights is singular (a basis function with a weight sees \
-                 no pairs); the solver should have dropped it"
+                "A^T A over the columns with non-zero weights is zero or not finite (no basis function with a \
+                 weight sees any pair); the solver should have dropped them"
                     .into(),
             )
         })?;
-        // L^T w* = L^-1 (G w*), without forming G w*.
-        let target: Vec<f64> = (0..mk).map(|p| (p..mk).map(|q| l[q * mk + p] * w[kept[q]]).sum()).collect();
+        // L^-1 (G w*), by forward substitution.
+        let mut target: Vec<f64> = (0..mk).map(|p| (0..mk).map(|q| g[p * mk + q] * w[kept[q]]).sum()).collect();
+        for p in 0..mk {
+            let s: f64 = (0..p).map(|q| l[p * mk + q] * target[q]).sum();
+            target[p] = (target[p] - s) / l[p * mk + p];
+        }
 
         let r_max = kept
             .iter()
@@ -755,6 +771,17 @@ mod tests {
     /// A synthetic capture of a material: the same pair geometry for every channel, the
     /// radiances of each channel's dipole, the exact least-squares weights.
     fn synthetic(dipoles: &[DipoleParams], dropped: &[usize], with_projection: bool) -> (LinearSystem, Profile) {
+        synthetic_with(dipoles, dropped, with_projection, false)
+    }
+
+    /// With `tie`, the last column of A is half the one before it (a singular A^T A), and the
+    /// raw weights share that pair's weight between both columns, which leaves A w unchanged.
+    fn synthetic_with(
+        dipoles: &[DipoleParams],
+        dropped: &[usize],
+        with_projection: bool,
+        tie: bool,
+    ) -> (LinearSystem, Profile) {
         let basis = Basis { kind: BasisKind::PiecewiseConstant, count: BINS, radius: RADIUS };
         let mut rng = Xoshiro256PlusPlus::seed_from_u64(42);
         let receivers: Vec<Vec<(f64, f64)>> = (0..300).map(|_| pairs(&mut rng)).collect();
@@ -776,6 +803,10 @@ mod tests {
                 if h < BINS {
                     a.row_mut(i)[h] += k;
                 }
+            }
+            if tie {
+                let row = a.row_mut(i);
+                row[BINS - 1] = 0.5 * row[BINS - 2];
             }
         }
         let mut weight = Matrix::zeros(BINS, fine);
@@ -805,7 +836,18 @@ mod tests {
         let mut profile_channels = Vec::new();
         for d in dipoles {
             let b: Vec<f64> = receivers.iter().map(|ps| ps.iter().map(|&(r, k)| k * d.rd(r)).sum()).collect();
-            let w = least_squares(&a, &b, dropped);
+            let w = if tie {
+                let mut solve_without: Vec<usize> = dropped.to_vec();
+                solve_without.push(BINS - 1);
+                let mut w = least_squares(&a, &b, &solve_without);
+                // Moving t from column BINS - 2 to BINS - 1 as 2t keeps A w.
+                let t = 0.2 * w[BINS - 2];
+                w[BINS - 2] -= t;
+                w[BINS - 1] = 2.0 * t;
+                w
+            } else {
+                least_squares(&a, &b, dropped)
+            };
             profile_channels.push(ChannelProfile { raw: Some((basis, w)), ..Default::default() });
             channels.push(ChannelSystem { a: a.clone(), b, projection: with_projection.then(|| projection.clone()) });
         }
@@ -928,6 +970,19 @@ mod tests {
                 assert_eq!(ch.raw, ch_in.raw);
                 assert!(ch.dipole.is_some());
             }
+        }
+    }
+
+    #[test]
+    fn projection_route_fits_a_system_whose_gram_matrix_is_singular() {
+        // Two proportional columns, as a smooth basis's near-duplicate functions give: A^T A
+        // is singular, and the fit must still recover the material from the other columns.
+        let truth = material("apple").unwrap().dipoles(1.3);
+        let (system, profile) = synthetic_with(&truth, &[], true, true);
+        let (record, _) = fit_node(vec![("profile", Value::Profile(profile)), ("system", Value::System(system))]);
+        for (c, (ea, ee)) in errors(&record, &truth).into_iter().enumerate() {
+            println!("channel {c}: albedo error {ea:.2e}, extinction error {ee:.2e}");
+            assert!(ea < 0.005 && ee < 0.02, "channel {c}: {ea} {ee}");
         }
     }
 
