@@ -225,19 +225,26 @@ fn re_rendering_with_the_estimate_explains_path_traced_images_as_well_as_the_tru
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
-#[test]
-fn table_1_ordering_piecewise_constant_is_best_conditioned_gaussians_and_hermite_worst() {
+/// The five basis kinds of Table 1.
+const BASES: [&str; 5] =
+    ["piecewise_constant_basis", "piecewise_linear_basis", "gaussian_basis", "hermite_basis", "legendre_basis"];
+
+/// Sweep `graph` over every basis swap times `other`, cached in and written to a fresh
+/// folder (kept alive by the returned guard).
+fn sweep_bases(graph: &str, other: bssrdf::sweep::Axis) -> (tempfile::TempDir, Vec<bssrdf::sweep::SweepRow>) {
     let tmp = tempfile::tempdir().unwrap();
     let session = session();
-    let bases =
-        ["piecewise_constant_basis", "piecewise_linear_basis", "gaussian_basis", "hermite_basis", "legendre_basis"];
-    let axes = [
-        bssrdf::sweep::Axis::swap_each(&format!("basis={}", bases.join(","))).unwrap(),
-        bssrdf::sweep::Axis::vary("basis.count=10,20").unwrap(),
-    ];
-    let request = session.request(repo().join("graphs/basis-study.ron"), &[], &[]);
+    let axes = [bssrdf::sweep::Axis::swap_each(&format!("basis={}", BASES.join(","))).unwrap(), other];
+    let request = session.request(repo().join(graph), &[], &[]);
     let config = RunConfig { cache_dir: Some(tmp.path().join("cache")), ..Default::default() };
     let rows = bssrdf::sweep::sweep(&session, &request, &axes, &config, tmp.path(), None).unwrap();
+    (tmp, rows)
+}
+
+#[test]
+fn table_1_ordering_piecewise_constant_is_best_conditioned_gaussians_and_hermite_worst() {
+    let bases = BASES;
+    let (tmp, rows) = sweep_bases("graphs/basis-study.ron", bssrdf::sweep::Axis::vary("basis.count=10,20").unwrap());
     let cond = |basis: &str, m: &str| -> f64 {
         let r = rows.iter().find(|r| r.values == [basis.to_string(), m.to_string()]).unwrap();
         // A solver that fails on an ill-conditioned basis counts as infinitely ill-conditioned.
@@ -260,17 +267,8 @@ fn table_1_ordering_piecewise_constant_is_best_conditioned_gaussians_and_hermite
 fn every_basis_and_solver_swap_runs_the_controlled_graph_to_a_dipole() {
     // `--swap basis=...` and `--swap solve=...` must work: the smooth bases give a numerically
     // singular A^T A, which the dipole fit has to take as well as the solvers do.
-    let tmp = tempfile::tempdir().unwrap();
-    let session = session();
-    let bases =
-        ["piecewise_constant_basis", "piecewise_linear_basis", "gaussian_basis", "hermite_basis", "legendre_basis"];
-    let axes = [
-        bssrdf::sweep::Axis::swap_each(&format!("basis={}", bases.join(","))).unwrap(),
-        bssrdf::sweep::Axis::swap_each("solve=qmr_solve,dense_solve").unwrap(),
-    ];
-    let request = session.request(repo().join("graphs/controlled.ron"), &[], &[]);
-    let config = RunConfig { cache_dir: Some(tmp.path().join("cache")), ..Default::default() };
-    let rows = bssrdf::sweep::sweep(&session, &request, &axes, &config, tmp.path(), None).unwrap();
+    let solvers = bssrdf::sweep::Axis::swap_each("solve=qmr_solve,dense_solve").unwrap();
+    let (_tmp, rows) = sweep_bases("graphs/controlled.ron", solvers);
     assert_eq!(rows.len(), 10);
     let mut failures = vec![];
     for row in &rows {

@@ -24,6 +24,7 @@ use rayon::prelude::*;
 use serde::Deserialize;
 
 use super::channel_name;
+use crate::solve::normal::{cholesky, forward_substitute, gram};
 
 pub struct DipoleFit;
 
@@ -320,7 +321,7 @@ impl Objective {
         if mk == 0 {
             return Err(profile_error("all raw weights are 0: the solver kept no basis function".into()));
         }
-        let (g, _) = crate::solve::normal::gram(a, &kept, None);
+        let (g, _) = gram(a, &kept, None);
         // The metric is (G + ridge I)^-1: the smooth bases give a G that is singular to
         // rounding (condition numbers of 1e12 and more, Table 1), and the ridge keeps its
         // Cholesky factor defined while capping the weight of the directions only rounding
@@ -328,19 +329,16 @@ impl Objective {
         let ridge = GRAM_RIDGE * (0..mk).map(|p| g[p * mk + p]).fold(0.0, f64::max);
         let mut g_ridge = g.clone();
         (0..mk).for_each(|p| g_ridge[p * mk + p] += ridge);
-        let l = cholesky(&g_ridge, mk).ok_or_else(|| {
+        let l = cholesky(&g_ridge, mk, 0.0).ok_or_else(|| {
             system_error(
                 "A^T A over the columns with non-zero weights is zero or not finite (no basis function with a \
                  weight sees any pair); the solver should have dropped them"
                     .into(),
             )
         })?;
-        // L^-1 (G w*), by forward substitution.
+        // L^-1 (G w*).
         let mut target: Vec<f64> = (0..mk).map(|p| (0..mk).map(|q| g[p * mk + q] * w[kept[q]]).sum()).collect();
-        for p in 0..mk {
-            let s: f64 = (0..p).map(|q| l[p * mk + q] * target[q]).sum();
-            target[p] = (target[p] - s) / l[p * mk + p];
-        }
+        forward_substitute(&l, mk, &mut target);
 
         let r_max = kept
             .iter()
@@ -375,16 +373,9 @@ impl Objective {
         // Premultiply by L^-1 column by column.
         let mut col = vec![0.0; mk];
         for j in 0..n {
-            for p in 0..mk {
-                let mut s = map[p * n + j];
-                for q in 0..p {
-                    s -= l[p * mk + q] * col[q];
-                }
-                col[p] = s / l[p * mk + p];
-            }
-            for p in 0..mk {
-                map[p * n + j] = col[p];
-            }
+            (0..mk).for_each(|p| col[p] = map[p * n + j]);
+            forward_substitute(&l, mk, &mut col);
+            (0..mk).for_each(|p| map[p * n + j] = col[p]);
         }
         Ok(Objective { nodes, scale: vec![1.0; n], map: Some(map), target, length: basis.radius, free_scale: false })
     }
@@ -456,25 +447,6 @@ impl Objective {
 fn lagrange4(t: f64) -> [f64; 4] {
     let (a, b, c, d) = (t, t - 1.0, t - 2.0, t - 3.0);
     [-b * c * d / 6.0, a * c * d / 2.0, -a * b * d / 2.0, a * b * c / 6.0]
-}
-
-/// Lower-triangular L with L L^T = G (row-major n x n), None unless G is positive definite.
-fn cholesky(g: &[f64], n: usize) -> Option<Vec<f64>> {
-    let mut l = vec![0.0; n * n];
-    for i in 0..n {
-        for j in 0..=i {
-            let s: f64 = g[i * n + j] - (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum::<f64>();
-            if i == j {
-                if s.is_nan() || s <= 0.0 {
-                    return None;
-                }
-                l[i * n + i] = s.sqrt();
-            } else {
-                l[i * n + j] = s / l[j * n + j];
-            }
-        }
-    }
-    Some(l)
 }
 
 /// DipoleParams::rd with the per-dipole constants hoisted out of the loop over distances.
@@ -931,7 +903,7 @@ mod tests {
                     }
                 }
             }
-            let l = cholesky(&gram, BINS).unwrap();
+            let l = cholesky(&gram, BINS, 0.0).unwrap();
             let mut y = [0.0; BINS];
             for p in 0..BINS {
                 y[p] = (g[p] - (0..p).map(|q| l[p * BINS + q] * y[q]).sum::<f64>()) / l[p * BINS + p];

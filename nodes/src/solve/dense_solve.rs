@@ -92,29 +92,13 @@ impl Reduced {
     fn by_cholesky(problem: &ChannelProblem) -> Option<Reduced> {
         let k = problem.columns.kept.len();
         let scale: Vec<f64> = problem.columns.kept.iter().map(|&j| 1.0 / problem.columns.norms[j]).collect();
-        let (g, c) = (&problem.normal.g, &problem.normal.c);
-        let mut r = vec![0.0; k * k];
-        for p in 0..k {
-            for j in p..k {
-                let dot: f64 = (0..p).map(|i| r[i * k + p] * r[i * k + j]).sum();
-                let v = g[p * k + j] * scale[p] * scale[j] - dot;
-                if j == p {
-                    // Also refuses NaN.
-                    if v.is_nan() || v < GRAM_MIN_PIVOT * GRAM_MIN_PIVOT {
-                        return None;
-                    }
-                    r[p * k + p] = v.sqrt();
-                } else {
-                    r[p * k + j] = v / r[p * k + p];
-                }
-            }
-        }
-        // Forward substitution R^T q = A_s^T b.
-        let mut q = vec![0.0; k];
-        for p in 0..k {
-            let dot: f64 = (0..p).map(|i| r[i * k + p] * q[i]).sum();
-            q[p] = (c[p] * scale[p] - dot) / r[p * k + p];
-        }
+        // A_s^T A_s is G scaled by its diagonal (the squared column norms): R = L^T, and
+        // R^T q = A_s^T b.
+        let l = normal::cholesky(&problem.normal.jacobi_scaled()?, k, GRAM_MIN_PIVOT * GRAM_MIN_PIVOT)?;
+        let c = &problem.normal.c;
+        let mut q: Vec<f64> = (0..k).map(|p| c[p] * scale[p]).collect();
+        normal::forward_substitute(&l, k, &mut q);
+        let r = (0..k * k).map(|e| l[(e % k) * k + e / k]).collect();
         Some(Reduced { k, r, q })
     }
 

@@ -217,6 +217,35 @@ impl NormalEquations {
     }
 }
 
+/// Lower-triangular L (row-major n x n) with L L^T = G, or `None` when a pivot (a squared
+/// diagonal entry of L) is NaN or not above `min_pivot`: 0 asks only for positive
+/// definiteness, a larger floor refuses columns too close to the span of those before.
+pub(crate) fn cholesky(g: &[f64], n: usize, min_pivot: f64) -> Option<Vec<f64>> {
+    let mut l = vec![0.0; n * n];
+    for i in 0..n {
+        for j in 0..=i {
+            let s: f64 = g[i * n + j] - (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum::<f64>();
+            if i == j {
+                if s.is_nan() || s <= min_pivot {
+                    return None;
+                }
+                l[i * n + i] = s.sqrt();
+            } else {
+                l[i * n + j] = s / l[j * n + j];
+            }
+        }
+    }
+    Some(l)
+}
+
+/// Solve L x = b in place for a lower-triangular L (row-major n x n).
+pub(crate) fn forward_substitute(l: &[f64], n: usize, b: &mut [f64]) {
+    for p in 0..n {
+        let s: f64 = (0..p).map(|q| l[p * n + q] * b[q]).sum();
+        b[p] = (b[p] - s) / l[p * n + p];
+    }
+}
+
 /// `lambda_max / lambda_min` of a symmetric k x k matrix; infinite when it is not positive
 /// definite in floating point (or the eigenvalues cannot be computed).
 pub(crate) fn condition_number(k: usize, g: &[f64]) -> f64 {
