@@ -59,7 +59,7 @@ fn a_photo_and_its_matte_give_light_depth_and_a_monotone_profile() {
     for ch in profile["channels"].as_array().unwrap() {
         let rd: Vec<f64> = ch["rd"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
         assert!(rd.iter().all(|&v| v >= 0.0), "negative profile in {}", ch["channel"]);
-        assert!(rd.windows(2).all(|w| w[1] <= w[0] + 1e-12), "profile increases in {}", ch["channel"]);
+        assert!(rd.windows(2).all(|w| w[1] <= w[0]), "profile increases in {}", ch["channel"]);
     }
 
     // Swapping the depth estimator reruns only what depends on the depth.
@@ -298,6 +298,57 @@ fn hdr_and_an_8_bit_png_of_it_give_the_same_light() {
     if checked == 0 {
         eprintln!("skipping: no capture with image.hdr in {}", gt.display());
     }
+}
+
+#[test]
+fn a_matte_with_stray_specks_and_a_pinhole_gives_the_profile_of_the_clean_matte() {
+    use bssrdf_nodes::imageio::{encode_mask_png, read_mask, MatteChannel};
+    let tmp = tempfile::tempdir().unwrap();
+    let example = repo().join("examples/marble-ellipsoid");
+    let clean = read_mask(&example.join("matte.png"), MatteChannel::Auto, 0.5).unwrap();
+    let (w, h) = (clean.width, clean.height);
+    let mut damaged = clean.clone();
+    // Specks in the corners and on an edge, far outside the object, and a pinhole of 3 x 3
+    // pixels at the object's centroid.
+    for (row, col) in [(0, 0), (h - 1, w - 1), (0, w - 1), (h / 2, 0), (h / 2, 1)] {
+        damaged.data[row * w + col] = true;
+    }
+    let object: Vec<usize> = (0..clean.len()).filter(|&p| clean.data[p]).collect();
+    let (cr, cc) = (
+        object.iter().map(|p| p / w).sum::<usize>() / object.len(),
+        object.iter().map(|p| p % w).sum::<usize>() / object.len(),
+    );
+    for row in cr - 1..=cr + 1 {
+        for col in cc - 1..=cc + 1 {
+            assert!(clean.data[row * w + col], "the pinhole must lie inside the object");
+            damaged.data[row * w + col] = false;
+        }
+    }
+    let damaged_path = tmp.path().join("damaged.png");
+    std::fs::write(&damaged_path, encode_mask_png(&damaged).unwrap()).unwrap();
+
+    let session = session();
+    let run = |matte: &std::path::Path, out: &str| {
+        let sets =
+            [format!("image.path={}", example.join("image.exr").display()), format!("matte.path={}", matte.display())];
+        let config = RunConfig { out_dir: Some(tmp.path().join(out)), no_cache: true, ..Default::default() };
+        session.run(&session.request(repo().join("graphs/single-image.ron"), &sets, &[]), &config).unwrap();
+        std::fs::read(tmp.path().join(out).join("profile.json")).unwrap()
+    };
+    let reference = run(&example.join("matte.png"), "clean");
+    let repaired = run(&damaged_path, "damaged");
+    assert!(reference == repaired, "the damaged matte's profile differs from the clean matte's");
+    // Without the cleaning the same matte gives another profile: the test has teeth.
+    let sets = [
+        format!("image.path={}", example.join("image.exr").display()),
+        format!("matte.path={}", damaged_path.display()),
+        "clean.min_part=0".to_string(),
+        "clean.max_hole=0".to_string(),
+    ];
+    let out = tmp.path().join("uncleaned");
+    let config = RunConfig { out_dir: Some(out.clone()), no_cache: true, ..Default::default() };
+    session.run(&session.request(repo().join("graphs/single-image.ron"), &sets, &[]), &config).unwrap();
+    assert!(std::fs::read(out.join("profile.json")).unwrap() != reference, "the damage should change the profile");
 }
 
 /// Run the single-image graph on `image` and `matte` and return its error message.

@@ -76,7 +76,7 @@ impl Node for DipoleFit {
     }
 
     fn version(&self) -> u32 {
-        4
+        5
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -641,6 +641,15 @@ fn levenberg_marquardt(
             break;
         }
         let floor = 1e-15 * (jtj[0][0] + jtj[1][1]).max(1e-300);
+        // A parameter on its bound whose descent points out of the box is held there. On
+        // the albedo -> 1 plateau its column is nearly zero, so a joint step would be almost
+        // all albedo, clamped away, and the extinction would never move.
+        let held: [bool; 2] = std::array::from_fn(|p| {
+            (theta[p] <= bounds[p].0 && jtr[p] > 0.0) || (theta[p] >= bounds[p].1 && jtr[p] < 0.0)
+        });
+        if held[0] && held[1] {
+            break;
+        }
         let mut improved = false;
         let mut step = [0.0; 2];
         while lambda < 1e15 {
@@ -648,11 +657,20 @@ fn levenberg_marquardt(
             let d = jtj[1][1] + lambda * jtj[1][1].max(floor);
             let b = jtj[0][1];
             let det = a * d - b * b;
-            if det.is_nan() || det <= 0.0 {
+            if held[0] || held[1] {
+                let (q, diag) = if held[0] { (1, d) } else { (0, a) };
+                if diag.is_nan() || diag <= 0.0 {
+                    lambda *= 4.0;
+                    continue;
+                }
+                step = [0.0; 2];
+                step[q] = -jtr[q] / diag;
+            } else if det.is_nan() || det <= 0.0 {
                 lambda *= 4.0;
                 continue;
+            } else {
+                step = [-(d * jtr[0] - b * jtr[1]) / det, -(a * jtr[1] - b * jtr[0]) / det];
             }
-            step = [-(d * jtr[0] - b * jtr[1]) / det, -(a * jtr[1] - b * jtr[0]) / det];
             // A trust region in theta: far steps land on the flat plateaus of the family
             // (albedo -> 1, no decay) and take many damped steps to come back.
             let longest = step[0].abs().max(step[1].abs());
@@ -995,6 +1013,36 @@ mod tests {
             for (c, (ea, ee)) in errors(&record, &truth).into_iter().enumerate() {
                 println!("{name} curve channel {c}: albedo error {ea:.2e}, extinction error {ee:.2e}");
                 assert!(ea < 1e-3 && ee < 1e-2, "{name} channel {c}: {ea} {ee}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_fit_pressed_against_the_albedo_bound_still_finds_the_best_extinction() {
+        // Data with a longer tail than any dipole of their decay: the best fit wants an
+        // albedo above 1 and rests on its bound, where the extinction must still be refined,
+        // not left where the start grid put it (steps of about 10 %).
+        let d = DipoleParams { sigma_s_prime: 1.7, sigma_a: 1e-4, eta: 1.3 };
+        let support = 30.0;
+        for free_scale in [false, true] {
+            let n = 256;
+            let nodes: Vec<f64> = (0..n).map(|j| (j as f64 + 0.5) / n as f64 * support).collect();
+            let target = nodes.iter().map(|&r| r * d.rd(r) * (1.0 + r / 3.0)).collect();
+            let obj = Objective { scale: nodes.clone(), nodes, map: None, target, length: support, free_scale };
+            let f = fit(&obj, 1.3).unwrap();
+            let theta =
+                [f.dipole.sigma_t_prime().ln(), (f.dipole.reduced_albedo() / (1.0 - f.dipole.reduced_albedo())).ln()];
+            assert!(theta[1] > bounds(support)[1].1 - 1e-6, "the albedo should rest on its bound: {theta:?}");
+            let mut work = Work::default();
+            let best = work.cost(&obj, theta, 1.3);
+            for step in [1e-3, 1e-2, 3e-2] {
+                for sign in [-1.0, 1.0] {
+                    let c = work.cost(&obj, [theta[0] + sign * step, theta[1]], 1.3);
+                    assert!(
+                        c >= best * (1.0 - 1e-9),
+                        "free scale {free_scale}: ln sigma_t' {sign} * {step} lowers the misfit {best} to {c}"
+                    );
+                }
             }
         }
     }

@@ -68,10 +68,20 @@ pub(crate) fn sample_support(profile: &Profile, c: usize) -> f64 {
 }
 
 /// `samples` uniform distances over [0, support] and Rd at each.
+///
+/// The smooth curve and the dipole are non-increasing, but rounding in their evaluation can
+/// raise a sample on a flat stretch by an ulp; a running minimum keeps the samples exactly
+/// non-increasing, as the representation is. Raw expansions are written as they are.
 pub(crate) fn sample_channel(profile: &Profile, c: usize, samples: usize) -> (Vec<f64>, Vec<f64>) {
     let support = sample_support(profile, c);
+    let channel = &profile.channels[c];
     let r: Vec<f64> = (0..samples).map(|i| support * i as f64 / (samples - 1) as f64).collect();
-    let rd = r.iter().map(|&r| profile.channels[c].eval(r)).collect();
+    let mut rd: Vec<f64> = r.iter().map(|&r| channel.eval(r)).collect();
+    if matches!(rd_source(channel), "smooth" | "dipole") {
+        for i in 1..rd.len() {
+            rd[i] = rd[i].min(rd[i - 1]);
+        }
+    }
     (r, rd)
 }
 
@@ -134,7 +144,7 @@ impl Node for SaveProfile {
          bases) and the sampled curve, optionally on a log y axis that leaves out values <= 0."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![PortSpec::input("profile", ValueType::Profile, "the profile to save")]
@@ -207,6 +217,45 @@ pub(crate) mod tests {
         match &out["files"] {
             Value::Files(f) => f.clone(),
             v => panic!("{:?}", v.value_type()),
+        }
+    }
+
+    #[test]
+    fn written_samples_of_a_curve_with_flat_stretches_never_rise() {
+        // A monotone curve whose flat stretches evaluate an ulp high here and there, as the
+        // smoothing leaves them: h00 v + h01 v is not always exactly v.
+        let knots: Vec<f64> = (0..=12).map(|k| k as f64 * 0.25).collect();
+        let values: Vec<f64> = knots
+            .iter()
+            .map(|&r| {
+                if r < 1.0 {
+                    0.9 - 0.5 * r
+                } else if r < 2.5 {
+                    0.16040514549752602
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let slopes = crate::io::load_profile::monotone_slopes(&knots, &values);
+        let curve = HermiteCurve { knots, values, slopes };
+        let channel = ChannelProfile { raw: None, smooth: Some(curve), dipole: None };
+        let profile = Profile { unit: DistanceUnit::Mm, channels: vec![channel.clone(), channel.clone(), channel] };
+        let samples = 4001;
+        let direct: Vec<f64> = (0..samples).map(|i| profile.channels[0].eval(3.0 * i as f64 / 4000.0)).collect();
+        assert!(direct.windows(2).any(|w| w[1] > w[0]), "the direct evaluation should rise by an ulp somewhere");
+        let files = save(profile, &[("samples", ron::Value::Number(samples.into()))]);
+        let json: serde_json::Value = serde_json::from_slice(&files.0[0].bytes).unwrap();
+        for ch in json["channels"].as_array().unwrap() {
+            let rd: Vec<f64> = ch["rd"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            assert_eq!(rd.len(), samples as usize);
+            for (i, w) in rd.windows(2).enumerate() {
+                assert!(w[1] <= w[0], "rd rises at sample {i}: {} -> {}", w[0], w[1]);
+            }
+            // The running minimum only removes rounding: every sample is within 1e-15 of the curve.
+            for (a, b) in rd.iter().zip(&direct) {
+                assert!((a - b).abs() <= 1e-15 * b.abs().max(1e-300), "{a} vs {b}");
+            }
         }
     }
 

@@ -884,7 +884,7 @@ const RENDER_LIGHTS: [(&str, [f64; 3]); 3] = [
 const SPHERE_FILL: f64 = 0.9;
 
 /// This node's own code version; its key also carries the sphere renders' (see `version`).
-const REPORT_VERSION: u32 = 2;
+const REPORT_VERSION: u32 = 3;
 
 /// A sphere of `diameter` mm filling SPHERE_FILL of an `n` x `n` grid.
 fn sphere_surface(n: usize, diameter: f64) -> Surface {
