@@ -76,7 +76,7 @@ impl Node for DipoleFit {
     }
 
     fn version(&self) -> u32 {
-        5
+        6
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -97,8 +97,9 @@ impl Node for DipoleFit {
             PortSpec::output(
                 "dipole",
                 ValueType::Record,
-                "reduced_albedo, reduced_extinction_per_mm, sigma_s_prime_per_mm, sigma_a_per_mm (per channel), \
-                 eta, distance_unit, fit_residual (relative, per channel), amplitude (per channel), method",
+                "reduced_albedo, reduced_extinction_per_U, sigma_s_prime_per_U, sigma_a_per_U (per channel, U the \
+                 distance_unit: mm, or object_width for a single-image profile), eta, distance_unit, fit_residual \
+                 (relative, per channel), amplitude (per channel), method",
             ),
             PortSpec::output("profile", ValueType::Profile, "the input profile with `dipole` set per channel"),
         ]
@@ -165,18 +166,21 @@ impl Node for DipoleFit {
             .collect::<Result<_, NodeError>>()?;
 
         let method = if projection.is_some() { "projection" } else { "curve" };
-        let per = |f: fn(&Fit) -> f64| fits.iter().map(f).collect::<Vec<_>>();
-        let record = serde_json::json!({
-            "reduced_albedo": per(|f| f.dipole.reduced_albedo()),
-            "reduced_extinction_per_mm": per(|f| f.dipole.sigma_t_prime()),
-            "sigma_s_prime_per_mm": per(|f| f.dipole.sigma_s_prime),
-            "sigma_a_per_mm": per(|f| f.dipole.sigma_a),
-            "eta": eta,
-            "distance_unit": profile.unit.as_str(),
-            "fit_residual": per(|f| f.residual),
-            "amplitude": per(|f| f.amplitude),
-            "method": method,
-        });
+        let per = |f: fn(&Fit) -> f64| serde_json::json!(fits.iter().map(f).collect::<Vec<_>>());
+        // Coefficients are per unit of the profile's distances, and their keys say which: a
+        // single-image profile is in object widths, not millimetres.
+        let unit = profile.unit.as_str();
+        let record = serde_json::Value::Object(serde_json::Map::from_iter([
+            ("reduced_albedo".to_string(), per(|f| f.dipole.reduced_albedo())),
+            (format!("reduced_extinction_per_{unit}"), per(|f| f.dipole.sigma_t_prime())),
+            (format!("sigma_s_prime_per_{unit}"), per(|f| f.dipole.sigma_s_prime)),
+            (format!("sigma_a_per_{unit}"), per(|f| f.dipole.sigma_a)),
+            ("eta".to_string(), serde_json::json!(eta)),
+            ("distance_unit".to_string(), serde_json::json!(unit)),
+            ("fit_residual".to_string(), per(|f| f.residual)),
+            ("amplitude".to_string(), per(|f| f.amplitude)),
+            ("method".to_string(), serde_json::json!(method)),
+        ]));
         let mut out = profile.clone();
         for (ch, f) in out.channels.iter_mut().zip(&fits) {
             ch.dipole = Some(f.dipole);
@@ -1082,6 +1086,20 @@ mod tests {
             let (fixed, _) = fit_node(vec![("profile", Value::Profile(dim))]);
             assert!(errors(&fixed, &truth).iter().any(|(ea, _)| *ea > 1e-2));
         }
+    }
+
+    #[test]
+    fn coefficient_keys_name_the_profiles_distance_unit() {
+        let truth = material("apple").unwrap().dipoles(1.3);
+        let widths = Profile { unit: DistanceUnit::ObjectWidth, ..sampled_curve(&truth, 30.0) };
+        let (record, _) = fit_node(vec![("profile", Value::Profile(widths))]);
+        assert_eq!(record["distance_unit"], "object_width");
+        for key in ["reduced_extinction", "sigma_s_prime", "sigma_a"] {
+            assert!(record[format!("{key}_per_object_width")].is_array(), "{key} per object width: {record}");
+            assert!(record.get(format!("{key}_per_mm")).is_none(), "{key} is not per mm: {record}");
+        }
+        let (record, _) = fit_node(vec![("profile", Value::Profile(sampled_curve(&truth, 30.0)))]);
+        assert!(record["reduced_extinction_per_mm"].is_array());
     }
 
     #[test]
