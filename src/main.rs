@@ -178,7 +178,7 @@ fn run(command: Command) -> Result<ExitCode> {
         Command::Check { graph, overrides } => {
             let request = session.request(&graph, &overrides.sets, &overrides.swaps);
             let plan = session.plan(&request).map_err(report)?;
-            println!("{}: ok, {} nodes", graph.display(), plan.nodes.len());
+            say(format_args!("{}: ok, {} nodes\n", graph.display(), plan.nodes.len()))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Explain { graph, overrides, cache } => {
@@ -186,20 +186,20 @@ fn run(command: Command) -> Result<ExitCode> {
             let config = config(&cache, None);
             let plan = session.plan(&request).map_err(report)?;
             let store = session.open_store(&request, &config).map_err(report)?;
-            println!("{}", bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref())));
+            say(format_args!("{}\n", bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref()))))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Nodes { kind, json } => {
             let text = bssrdf::catalog::catalogue(&session.registry, kind.as_deref(), json).ok_or_else(|| {
                 anyhow!("unknown node kind `{}`; `bssrdf nodes` lists them", kind.unwrap_or_default())
             })?;
-            println!("{text}");
+            say(format_args!("{text}\n"))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Dot { graph, overrides } => {
             let request = session.request(&graph, &overrides.sets, &overrides.swaps);
             let plan = session.plan(&request).map_err(report)?;
-            print!("{}", bssrdf::dot::to_dot(&plan));
+            say(format_args!("{}", bssrdf::dot::to_dot(&plan)))?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Sweep { graph, vary, swap_each, overrides, columns, out, cache } => {
@@ -229,23 +229,35 @@ fn run(command: Command) -> Result<ExitCode> {
             match action {
                 CacheAction::Stats => {
                     let s = store.stats();
-                    println!("{}: {} entries, {}", cache_dir.display(), s.entries, human(s.bytes));
+                    say(format_args!("{}: {} entries, {}\n", cache_dir.display(), s.entries, human(s.bytes)))?;
                 }
                 CacheAction::Gc { max_size } => {
                     let max = parse_size(&max_size).map_err(|e| anyhow!("--max-size {e}"))?;
                     let removed = store.gc(max);
                     let s = store.stats();
-                    println!(
-                        "removed {} entries ({}); {} entries, {} left",
+                    say(format_args!(
+                        "removed {} entries ({}); {} entries, {} left\n",
                         removed.entries,
                         human(removed.bytes),
                         s.entries,
                         human(s.bytes)
-                    );
+                    ))?;
                 }
             }
             Ok(ExitCode::SUCCESS)
         }
+    }
+}
+
+/// Write to standard output. A reader that has gone away (`bssrdf nodes | head`) ends the
+/// command quietly instead of panicking as `println!` does.
+fn say(text: std::fmt::Arguments) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_fmt(text).and_then(|()| out.flush()) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => std::process::exit(0),
+        Err(e) => Err(anyhow!("cannot write to standard output: {e}")),
     }
 }
 

@@ -113,6 +113,22 @@ fn a_node_error_names_the_node_and_the_file_and_fails() {
 }
 
 #[test]
+fn a_reader_that_stops_early_ends_the_listing_quietly() {
+    // `bssrdf nodes | head -3`: the pipe is closed before the listing is written.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_bssrdf"))
+        .args(["nodes"])
+        .current_dir(repo())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the binary runs");
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+    assert!(o.status.success(), "{:?}: {}", o.status, stderr(&o));
+}
+
+#[test]
 fn the_catalogue_lists_every_kind_with_ports_and_defaults() {
     let o = bssrdf(&["nodes", "--json"], &repo());
     assert!(o.status.success());
@@ -122,6 +138,7 @@ fn the_catalogue_lists_every_kind_with_ports_and_defaults() {
         "load_capture",
         "remove_highlights",
         "subtract_indirect",
+        "clean_matte",
         "irradiance_maps",
         "piecewise_constant_basis",
         "piecewise_linear_basis",

@@ -106,6 +106,40 @@ fn dipole_renders_of_measured_materials_are_recovered_better_than_table_2() {
 }
 
 #[test]
+fn a_sphere_lit_along_the_view_axis_is_recovered_as_well() {
+    // Under a head-on light a sphere's radiance is nearly all albedo; the extinction shows
+    // only in the dim rim, and the fit has a second valley that misses it by 30-70 %.
+    let tmp = tempfile::tempdir().unwrap();
+    let sphere = [
+        "shape.shape=sphere",
+        "shape.radii=(10.0, 10.0, 10.0)",
+        "shape.width=160",
+        "shape.height=160",
+        "light.direction=(0.0, 0.0, 1.0)",
+    ];
+    let mut failures = Vec::new();
+    for material in ["marble", "cream"] {
+        let (a, a_true, e, e_true) = estimate_dipole_render(material, &sphere, tmp.path());
+        for c in 0..3 {
+            let (ea, ee) = (rel_err(a[c], a_true[c]), rel_err(e[c], e_true[c]));
+            eprintln!(
+                "{material} head-on channel {c}: albedo error {:.4}%, extinction error {:.3}%",
+                ea * 100.0,
+                ee * 100.0
+            );
+            if ea > 0.005 || ee > 0.02 {
+                failures.push(format!(
+                    "{material} channel {c}: albedo {:.4}% extinction {:.3}%",
+                    ea * 100.0,
+                    ee * 100.0
+                ));
+            }
+        }
+    }
+    assert!(failures.is_empty(), "over tolerance (albedo 0.5 %, extinction 2 %):\n{}", failures.join("\n"));
+}
+
+#[test]
 fn path_traced_captures_give_the_reduced_albedo_within_two_percent() {
     let Some(gt) = shared_groundtruth() else { return };
     let session = session();

@@ -76,7 +76,7 @@ impl Node for DipoleFit {
     }
 
     fn version(&self) -> u32 {
-        6
+        7
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -497,10 +497,13 @@ fn bounds(length: f64) -> [(f64, f64); 2] {
     [((1e-3 / length).ln(), (1e5 / length).ln()), (-15.0, 20.0)]
 }
 
-/// A relative residual below which no further start is tried.
-const GOOD_FIT: f64 = 1e-3;
+/// A relative residual below which no further start is tried. Far below what a wrong valley
+/// leaves: on a sphere lit along the view axis the extinction is told apart only by the dim
+/// rim, and a wrong minimum fits to 1e-3 where the right one reaches 1e-4.
+const GOOD_FIT: f64 = 1e-5;
 
-/// Grid search, then Levenberg–Marquardt from the best few grid minima.
+/// Grid search, then Levenberg–Marquardt from the best few grid minima, each as found and
+/// refined on a finer local grid.
 fn fit(obj: &Objective, eta: f64) -> Result<Fit, String> {
     let mut work = Work::default();
     let norm2: f64 = obj.target.iter().map(|t| t * t).sum();
@@ -555,9 +558,13 @@ fn fit(obj: &Objective, eta: f64) -> Result<Fit, String> {
                 }
             }
         }
-        let fitted = levenberg_marquardt(obj, theta, eta, &bounds, &mut work);
-        if fitted.0 < result.0 {
-            result = fitted;
+        // The refined point can sit across a ridge from the grid point, in a neighbouring
+        // valley: descend from both.
+        for from in [start, theta] {
+            let fitted = levenberg_marquardt(obj, from, eta, &bounds, &mut work);
+            if fitted.0 < result.0 {
+                result = fitted;
+            }
         }
         // A close fit is the global one; other grid minima are only worth a descent when
         // the data are far from any dipole.
