@@ -47,6 +47,20 @@ fn rel_err(est: f64, truth: f64) -> f64 {
     (est - truth).abs() / truth.abs()
 }
 
+/// Print the per-channel errors of (estimated, true) reduced albedo and extinction, and
+/// return the channels over the acceptance tolerances (albedo 0.5 %, extinction 2 %).
+fn over_tolerance(label: &str, albedo: ([f64; 3], [f64; 3]), extinction: ([f64; 3], [f64; 3])) -> Vec<String> {
+    let mut failures = Vec::new();
+    for c in 0..3 {
+        let (ea, ee) = (rel_err(albedo.0[c], albedo.1[c]), rel_err(extinction.0[c], extinction.1[c]));
+        eprintln!("{label} channel {c}: albedo error {:.4}%, extinction error {:.3}%", ea * 100.0, ee * 100.0);
+        if ea > 0.005 || ee > 0.02 {
+            failures.push(format!("{label} channel {c}: albedo {:.4}% extinction {:.3}%", ea * 100.0, ee * 100.0));
+        }
+    }
+    failures
+}
+
 /// Render a capture of `material` on `shape` with the dipole renderer, estimate it with
 /// graphs/controlled.ron, and return (estimated, true) reduced albedo and extinction.
 fn estimate_dipole_render(material: &str, shape: &[&str], tmp: &Path) -> ([f64; 3], [f64; 3], [f64; 3], [f64; 3]) {
@@ -120,21 +134,54 @@ fn a_sphere_lit_along_the_view_axis_is_recovered_as_well() {
     let mut failures = Vec::new();
     for material in ["marble", "cream"] {
         let (a, a_true, e, e_true) = estimate_dipole_render(material, &sphere, tmp.path());
-        for c in 0..3 {
-            let (ea, ee) = (rel_err(a[c], a_true[c]), rel_err(e[c], e_true[c]));
-            eprintln!(
-                "{material} head-on channel {c}: albedo error {:.4}%, extinction error {:.3}%",
-                ea * 100.0,
-                ee * 100.0
-            );
-            if ea > 0.005 || ee > 0.02 {
-                failures.push(format!(
-                    "{material} channel {c}: albedo {:.4}% extinction {:.3}%",
-                    ea * 100.0,
-                    ee * 100.0
-                ));
-            }
-        }
+        failures.extend(over_tolerance(&format!("{material} head-on"), (a, a_true), (e, e_true)));
+    }
+    assert!(failures.is_empty(), "over tolerance (albedo 0.5 %, extinction 2 %):\n{}", failures.join("\n"));
+}
+
+/// A dipole render under two lights of different colours and directions, estimated the
+/// controlled way with the same two lights: no capture folder (whose case.json holds one
+/// light), the graph joins the lights itself.
+const TWO_LIGHTS: &str = r#"(
+    nodes: [
+        (id: "shape", kind: "analytic_surface",
+         params: (shape: "sphere", radii: (10.0, 10.0, 10.0), width: 160, height: 160, mm_per_pixel: 0.14)),
+        (id: "key", kind: "known_light", params: (direction: (-0.45, 0.45, 0.77), color: (1.0, 0.8, 0.6))),
+        (id: "fill", kind: "known_light", params: (direction: (0.7, -0.2, 0.68), intensity: 0.5, color: (0.4, 0.7, 1.0))),
+        (id: "lights", kind: "merge_lights", inputs: (a: "key.lights", b: "fill.lights")),
+        (id: "material", kind: "dipole_profile", params: (material: "marble", eta: 1.3)),
+        (id: "render", kind: "render", params: (exact: true),
+         inputs: (profile: "material.profile", surface: "shape.surface", lights: "lights.lights", eta: "material.eta")),
+        (id: "highlights", kind: "remove_highlights", inputs: (image: "render.image", matte: "shape.matte")),
+        (id: "irradiance", kind: "irradiance_maps",
+         inputs: (surface: "shape.surface", lights: "lights.lights", eta: "material.eta")),
+        (id: "basis", kind: "piecewise_constant_basis",
+         inputs: (image: "render.image", usable: "highlights.usable", surface: "shape.surface",
+                  irradiance: "irradiance.irradiance")),
+        (id: "solve", kind: "qmr_solve", inputs: (system: "basis.system")),
+        (id: "dipole", kind: "dipole_fit",
+         inputs: (profile: "solve.profile", system: "basis.system", eta: "material.eta")),
+        (id: "save", kind: "save_json", params: (file: "dipole.json"), inputs: (record: "dipole.dipole")),
+        (id: "truth", kind: "save_json", params: (file: "truth.json"), inputs: (record: "material.record")),
+    ],
+)"#;
+
+#[test]
+fn two_lights_of_different_colours_are_recovered_as_well() {
+    let tmp = tempfile::tempdir().unwrap();
+    let graph = tmp.path().join("two-lights.ron");
+    std::fs::write(&graph, TWO_LIGHTS).unwrap();
+    let session = session();
+    let mut failures = Vec::new();
+    for material in ["marble", "apple"] {
+        let out = tmp.path().join(material);
+        let request = session.request(&graph, &[format!("material.material={material}")], &[]);
+        let config = RunConfig { out_dir: Some(out.clone()), no_cache: true, ..Default::default() };
+        session.run(&request, &config).unwrap_or_else(|e| panic!("{material}: {e}"));
+        let (est, truth) = (json(&out.join("dipole.json")), json(&out.join("truth.json")));
+        let (a, a_true) = (triple(&est["reduced_albedo"]), triple(&truth["reduced_albedo"]));
+        let (e, e_true) = (triple(&est["reduced_extinction_per_mm"]), triple(&truth["reduced_extinction_per_mm"]));
+        failures.extend(over_tolerance(&format!("{material} two lights"), (a, a_true), (e, e_true)));
     }
     assert!(failures.is_empty(), "over tolerance (albedo 0.5 %, extinction 2 %):\n{}", failures.join("\n"));
 }

@@ -5,6 +5,7 @@
 //! - [`dipole_profile`]: the classical dipole as a profile, from a measured material.
 //! - [`analytic_surface`]: a sphere or ellipsoid with exact depth and normals.
 //! - [`known_light`]: one distant light.
+//! - [`merge_lights`]: one light set from two, for several known lights.
 //! - [`composite`]: a render put into a photograph through its matte (material transfer).
 //!
 //! Shared code, not a node: [`sphere_radiosity`], the forward model on an analytic sphere
@@ -16,6 +17,7 @@ pub mod analytic_surface;
 pub mod composite;
 pub mod dipole_profile;
 pub mod known_light;
+pub mod merge_lights;
 #[allow(clippy::module_inception)]
 pub mod render;
 pub mod sphere_radiosity;
@@ -25,6 +27,7 @@ pub fn register(registry: &mut Registry) {
     registry.register(dipole_profile::DipoleProfile);
     registry.register(analytic_surface::AnalyticSurface);
     registry.register(known_light::KnownLight);
+    registry.register(merge_lights::MergeLights);
     registry.register(composite::Composite);
 }
 
