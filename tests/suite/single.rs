@@ -328,27 +328,22 @@ fn a_matte_with_stray_specks_and_a_pinhole_gives_the_profile_of_the_clean_matte(
     std::fs::write(&damaged_path, encode_mask_png(&damaged).unwrap()).unwrap();
 
     let session = session();
-    let run = |matte: &std::path::Path, out: &str| {
-        let sets =
-            [format!("image.path={}", example.join("image.exr").display()), format!("matte.path={}", matte.display())];
+    let run = |matte: &std::path::Path, out: &str, extra: &[&str]| {
+        let mut sets = vec![
+            format!("image.path={}", example.join("image.exr").display()),
+            format!("matte.path={}", matte.display()),
+        ];
+        sets.extend(extra.iter().map(|s| s.to_string()));
         let config = RunConfig { out_dir: Some(tmp.path().join(out)), no_cache: true, ..Default::default() };
         session.run(&session.request(repo().join("graphs/single-image.ron"), &sets, &[]), &config).unwrap();
         std::fs::read(tmp.path().join(out).join("profile.json")).unwrap()
     };
-    let reference = run(&example.join("matte.png"), "clean");
-    let repaired = run(&damaged_path, "damaged");
+    let reference = run(&example.join("matte.png"), "clean", &[]);
+    let repaired = run(&damaged_path, "damaged", &[]);
     assert!(reference == repaired, "the damaged matte's profile differs from the clean matte's");
     // Without the cleaning the same matte gives another profile: the test has teeth.
-    let sets = [
-        format!("image.path={}", example.join("image.exr").display()),
-        format!("matte.path={}", damaged_path.display()),
-        "clean.min_part=0".to_string(),
-        "clean.max_hole=0".to_string(),
-    ];
-    let out = tmp.path().join("uncleaned");
-    let config = RunConfig { out_dir: Some(out.clone()), no_cache: true, ..Default::default() };
-    session.run(&session.request(repo().join("graphs/single-image.ron"), &sets, &[]), &config).unwrap();
-    assert!(std::fs::read(out.join("profile.json")).unwrap() != reference, "the damage should change the profile");
+    let uncleaned = run(&damaged_path, "uncleaned", &["clean.min_part=0", "clean.max_hole=0"]);
+    assert!(uncleaned != reference, "the damage should change the profile");
 }
 
 /// Run the single-image graph on `image` and `matte` and return its error message.

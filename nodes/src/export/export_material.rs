@@ -48,7 +48,7 @@ use serde::Deserialize;
 use serde_json::json;
 
 use crate::fit::channel_name;
-use crate::io::save_profile::rd_source;
+use crate::io::save_profile::{rd_source, sample_at};
 
 pub struct ExportMaterial;
 
@@ -408,13 +408,14 @@ fn blender_py(s: &Settings, m: &Material) -> String {
     )
 }
 
-/// `samples` uniform distances over [0, max] and Rd of each channel at each.
+/// `samples` uniform distances over [0, max] and Rd of each channel at each ([`sample_at`]).
 fn csv(profile: &Profile, max: f64, samples: usize) -> String {
+    let r: Vec<f64> = (0..samples).map(|i| max * i as f64 / (samples - 1) as f64).collect();
+    let columns: Vec<Vec<f64>> = profile.channels.iter().map(|c| sample_at(c, &r)).collect();
     let mut text = String::from("r_mm,R,G,B\n");
-    for i in 0..samples {
-        let r = max * i as f64 / (samples - 1) as f64;
-        let rd: Vec<f64> = profile.channels.iter().map(|c| c.eval(r)).collect();
-        text.push_str(&format!("{},{}\n", number(r), numbers(&rd, ",")));
+    for (i, r) in r.iter().enumerate() {
+        let rd: Vec<f64> = columns.iter().map(|column| column[i]).collect();
+        text.push_str(&format!("{},{}\n", number(*r), numbers(&rd, ",")));
     }
     text
 }
@@ -452,7 +453,7 @@ impl Node for ExportMaterial {
     }
 
     fn version(&self) -> u32 {
-        1
+        2
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

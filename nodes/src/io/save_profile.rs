@@ -67,22 +67,27 @@ pub(crate) fn sample_support(profile: &Profile, c: usize) -> f64 {
         .unwrap_or(1.0)
 }
 
-/// `samples` uniform distances over [0, support] and Rd at each.
+/// `samples` uniform distances over [0, support] and Rd at each ([`sample_at`]).
+pub(crate) fn sample_channel(profile: &Profile, c: usize, samples: usize) -> (Vec<f64>, Vec<f64>) {
+    let support = sample_support(profile, c);
+    let r: Vec<f64> = (0..samples).map(|i| support * i as f64 / (samples - 1) as f64).collect();
+    let rd = sample_at(&profile.channels[c], &r);
+    (r, rd)
+}
+
+/// Rd of `channel` at increasing distances `r`, as every writer of sampled profiles gives it.
 ///
 /// The smooth curve and the dipole are non-increasing, but rounding in their evaluation can
 /// raise a sample on a flat stretch by an ulp; a running minimum keeps the samples exactly
-/// non-increasing, as the representation is. Raw expansions are written as they are.
-pub(crate) fn sample_channel(profile: &Profile, c: usize, samples: usize) -> (Vec<f64>, Vec<f64>) {
-    let support = sample_support(profile, c);
-    let channel = &profile.channels[c];
-    let r: Vec<f64> = (0..samples).map(|i| support * i as f64 / (samples - 1) as f64).collect();
+/// non-increasing, as the representation is. A raw expansion is sampled as it is.
+pub(crate) fn sample_at(channel: &ChannelProfile, r: &[f64]) -> Vec<f64> {
     let mut rd: Vec<f64> = r.iter().map(|&r| channel.eval(r)).collect();
-    if matches!(rd_source(channel), "smooth" | "dipole") {
+    if channel.smooth.is_some() || channel.dipole.is_some() {
         for i in 1..rd.len() {
             rd[i] = rd[i].min(rd[i - 1]);
         }
     }
-    (r, rd)
+    rd
 }
 
 /// Which representation `ChannelProfile::eval` used, so a reader can restore the same one.

@@ -29,15 +29,8 @@ struct P {
 
 impl P {
     fn check(&self) -> Result<(), NodeError> {
-        for (name, v) in [("min_part", self.min_part), ("max_hole", self.max_hole)] {
-            if !(0.0..=1.0).contains(&v) {
-                return Err(NodeError::param(
-                    name,
-                    format!("must be a fraction in [0, 1] (0 turns the step off), got {v}"),
-                ));
-            }
-        }
-        Ok(())
+        crate::shape::in_range("min_part", self.min_part, 0.0, 1.0)?;
+        crate::shape::in_range("max_hole", self.max_hole, 0.0, 1.0)
     }
 }
 
@@ -176,12 +169,7 @@ impl Node for CleanMatte {
         let p: P = ctx.params()?;
         p.check()?;
         let MaskValue(mask) = ctx.input::<MaskValue>("matte")?;
-        if mask.len() != mask.width * mask.height {
-            return Err(NodeError::input("matte", "data does not match its size"));
-        }
-        if !mask.data.iter().any(|&m| m) {
-            return Err(NodeError::input("matte", "is empty: no object pixel; check the matte file"));
-        }
+        crate::shape::check_matte(mask)?;
         let (cleaned, changes) = clean(mask, p.min_part, p.max_hole);
         if changes.parts_removed > 0 {
             tracing::warn!(
