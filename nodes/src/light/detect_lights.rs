@@ -17,13 +17,21 @@
 //!    `min_gain`, is at least `min_intensity` of the strongest lobe, and is at least
 //!    `min_separation` away from the others in azimuth; the first k that fails ends the
 //!    search.
-//! 3. The zenith of each light from the shading inside the object: normals of a convex
-//!    dome raised on the matte (a sphere cap over the distance to the contour, exact for a
-//!    disc), and a robust (Tukey-weighted) fit of `Y = b + sum_k a_k max(0, n . l_k)` over
-//!    the interior with each l_k on its azimuth, solving each zenith by a grid and golden
-//!    section search. Matching the whole shading field rather than one ratio or the
-//!    position of the brightest point keeps the estimate stable when scattering blurs the
-//!    shading and when the capture is noisy or 8-bit.
+//! 3. The direction of each light from the shading inside the object: the normals of the
+//!    matte's smooth inflation ([`crate::shape::inflation`]: a sphere over a disc, an
+//!    ellipsoid as deep as it is narrow over an ellipse, the same shape `depth_layers`
+//!    gives by default), and a robust (Tukey-weighted) fit of
+//!    `Y = b + sum_k a_k max(0, n . l_k + e) / (1 + e)` over the interior, with a wrap `e`
+//!    for the light that subsurface scattering carries past the terminator. Each light's
+//!    zenith starts from a scan, its azimuth from the contour, and a pattern search moves
+//!    both and the wrap: the contour sees only the silhouette, whose brightness also depends
+//!    on how thick the object is there (an elongated object lit from the side of its end
+//!    is brightest along its long side). Matching the whole shading field rather than one
+//!    ratio or the position of the brightest point keeps the estimate stable when
+//!    scattering blurs the shading and when the capture is noisy or 8-bit.
+//!    The contour's choice of the number of lights is only a proposal: one more light is
+//!    kept only while it also cuts the interior fit's residual by `min_gain`, with every
+//!    light at least `min_intensity` of the strongest.
 //! 4. The relative RGB intensities: the same model fitted per channel with the directions
 //!    fixed. A single image cannot tell the object's albedo from the lights' common
 //!    colour, so the lights' colours are taken relative to their sum (one light comes out
@@ -546,112 +554,6 @@ fn contour_variance(samples: &[ContourSample]) -> f64 {
 /// The fraction of the contour's variance below which a fit is taken as exact.
 const EXPLAINED_FLOOR: f64 = 1e-4;
 
-/// Exact Euclidean distance from each object pixel's centre to the nearest background
-/// pixel's centre (Felzenszwalb & Huttenlocher), the image's outside counting as background.
-fn distance_to_background(mask: &Mask) -> Vec<f64> {
-    let (w, h) = (mask.width + 2, mask.height + 2);
-    const FAR: f64 = 1e20;
-    let mut g = vec![0.0f64; w * h];
-    for r in 0..mask.height {
-        for c in 0..mask.width {
-            if mask.data[r * mask.width + c] {
-                g[(r + 1) * w + c + 1] = FAR;
-            }
-        }
-    }
-    fn pass(f: &[f64], out: &mut [f64]) {
-        let n = f.len();
-        let mut v = vec![0usize; n];
-        let mut z = vec![0.0f64; n + 1];
-        let mut k = 0usize;
-        v[0] = 0;
-        z[0] = f64::NEG_INFINITY;
-        z[1] = f64::INFINITY;
-        for q in 1..n {
-            loop {
-                let p = v[k];
-                let s = ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * (q as f64 - p as f64));
-                if s <= z[k] && k > 0 {
-                    k -= 1;
-                } else {
-                    k += 1;
-                    v[k] = q;
-                    z[k] = s;
-                    z[k + 1] = f64::INFINITY;
-                    break;
-                }
-            }
-        }
-        k = 0;
-        for (q, o) in out.iter_mut().enumerate() {
-            while z[k + 1] < q as f64 {
-                k += 1;
-            }
-            let p = v[k];
-            *o = (q as f64 - p as f64).powi(2) + f[p];
-        }
-    }
-    let mut col = vec![0.0; h];
-    let mut col_out = vec![0.0; h];
-    for c in 0..w {
-        for r in 0..h {
-            col[r] = g[r * w + c];
-        }
-        pass(&col, &mut col_out);
-        for r in 0..h {
-            g[r * w + c] = col_out[r];
-        }
-    }
-    let mut row_out = vec![0.0; w];
-    for r in 0..h {
-        pass(&g[r * w..(r + 1) * w], &mut row_out);
-        g[r * w..(r + 1) * w].copy_from_slice(&row_out);
-    }
-    let mut out = vec![0.0; mask.len()];
-    for r in 0..mask.height {
-        for c in 0..mask.width {
-            out[r * mask.width + c] = g[(r + 1) * w + c + 1].sqrt();
-        }
-    }
-    out
-}
-
-/// Normals of a convex dome on the matte: over the distance d to the contour, a sphere cap
-/// of the object's inradius R, height sqrt(R^2 - (R - d)^2), so a disc becomes a sphere.
-fn dome_normals(mask: &Mask) -> Vec<Option<[f64; 3]>> {
-    let (w, h) = (mask.width, mask.height);
-    // The silhouette lies half a pixel beyond the last object pixel's centre.
-    let dist: Vec<f64> = distance_to_background(mask).iter().map(|d| (d - 0.5).max(0.0)).collect();
-    let radius = dist.iter().cloned().fold(0.0, f64::max);
-    let at = |r: usize, c: usize| dist[r * w + c];
-    let mut out = vec![None; w * h];
-    if !(radius.is_finite() && radius > 0.0) {
-        return out;
-    }
-    for r in 0..h {
-        for c in 0..w {
-            let i = r * w + c;
-            if !mask.data[i] {
-                continue;
-            }
-            let (cl, cr) = (c.saturating_sub(1), (c + 1).min(w - 1));
-            let (ru, rd) = (r.saturating_sub(1), (r + 1).min(h - 1));
-            // Outward is where the distance falls; y points up.
-            let ux = at(r, cl) - at(r, cr);
-            let uy = at(rd, c) - at(ru, c);
-            let norm = ux.hypot(uy);
-            let rho = (radius - dist[i]).clamp(0.0, radius);
-            let height = (radius * radius - rho * rho).max(0.0).sqrt();
-            out[i] = Some(if norm > 1e-9 {
-                [rho * ux / norm / radius, rho * uy / norm / radius, height / radius]
-            } else {
-                [0.0, 0.0, 1.0]
-            });
-        }
-    }
-    out
-}
-
 #[derive(Clone, Copy, Debug)]
 struct InteriorSample {
     normal: [f64; 3],
@@ -659,13 +561,13 @@ struct InteriorSample {
     lum: f64,
 }
 
-/// Below this dome n_z the dome's normals and the matte's partial pixels are unreliable.
+/// Below this n_z the inflated silhouette's normals and the matte's partial pixels are unreliable.
 const MIN_DOME_NZ: f64 = 0.25;
 /// The interior fit uses at most about this many pixels, on a regular lattice.
 const MAX_INTERIOR: usize = 2500;
 
 fn interior_samples(image: &Image, lum: &[f64], mask: &Mask) -> Vec<InteriorSample> {
-    let normals = dome_normals(mask);
+    let normals = crate::shape::inflation::silhouette_normals(mask);
     let count = normals.iter().filter(|n| n.is_some_and(|n| n[2] >= MIN_DOME_NZ)).count();
     let stride = ((count as f64 / MAX_INTERIOR as f64).sqrt().ceil() as usize).max(1);
     let mut out = Vec::new();
@@ -688,105 +590,123 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-/// Weighted fit of one channel given the light directions: (ambient, amplitudes), rss.
+/// The interior's shading model for one channel: `value ~ b + sum_k a_k wrapped(n . l_k)`,
+/// fitted with non-negative b and a_k; returns (b, a_1, ...) and the weighted rss.
 fn shading_fit(
     samples: &[InteriorSample],
     weights: &[f64],
     dirs: &[[f64; 3]],
+    wrap: f64,
     value: impl Fn(&InteriorSample) -> f64,
 ) -> (Vec<f64>, f64) {
     solve_nonneg(dirs.len() + 1, samples.len(), |s, f| {
         let smp = &samples[s];
         f[0] = 1.0;
         for (k, d) in dirs.iter().enumerate() {
-            f[k + 1] = dot(smp.normal, *d).max(0.0);
+            f[k + 1] = wrapped(dot(smp.normal, *d), wrap);
         }
         (value(smp), weights[s])
     })
 }
 
-/// The zenith of each light on its azimuth, by coordinate descent (grid, then golden
-/// section) inside a Tukey-reweighted least squares; returns the zeniths and weights.
-fn fit_zeniths(samples: &[InteriorSample], thetas: &[f64], max_zenith: f64) -> (Vec<f64>, Vec<f64>) {
+/// The clamped cosine widened by `wrap`: subsurface light reaches past the terminator.
+fn wrapped(cos: f64, wrap: f64) -> f64 {
+    (cos + wrap).max(0.0) / (1.0 + wrap)
+}
+
+/// Largest wrap of the interior model.
+const MAX_WRAP: f64 = 1.0;
+
+/// The interior fit: directions, shared wrap, robust weights and the rss.
+struct InteriorFit {
+    thetas: Vec<f64>,
+    phis: Vec<f64>,
+    wrap: f64,
+    weights: Vec<f64>,
+    rss: f64,
+}
+
+/// Each light's azimuth and zenith and the shared wrap, by pattern search inside a
+/// Tukey-reweighted least squares, from the contour's azimuths and a scan of zeniths.
+/// The azimuths may move from the contour's: the contour sees only the silhouette, whose
+/// brightness also depends on how thick the object is there.
+fn fit_directions(samples: &[InteriorSample], thetas: &[f64], max_zenith: f64) -> InteriorFit {
     let k = thetas.len();
-    // Each normal's component along each azimuth: n . l = p sin(phi) + n_z cos(phi).
-    let along: Vec<Vec<f64>> = thetas
-        .iter()
-        .map(|t| samples.iter().map(|s| s.normal[0] * t.cos() + s.normal[1] * t.sin()).collect())
-        .collect();
-    let rss_at = |phis: &[f64], weights: &[f64]| {
-        let trig: Vec<(f64, f64)> = phis.iter().map(|p| (p.sin(), p.cos())).collect();
-        solve_nonneg(k + 1, samples.len(), |i, f| {
-            f[0] = 1.0;
-            for j in 0..k {
-                f[j + 1] = (along[j][i] * trig[j].0 + samples[i].normal[2] * trig[j].1).max(0.0);
-            }
-            (samples[i].lum, weights[i])
-        })
-        .1
+    let rss_at = |p: &[f64], weights: &[f64]| {
+        let dirs: Vec<[f64; 3]> = (0..k).map(|j| direction(p[2 * j], p[2 * j + 1])).collect();
+        shading_fit(samples, weights, &dirs, p[2 * k], |s| s.lum).1
     };
-    let mut phis = vec![(45f64.to_radians()).min(max_zenith); k];
     let mut weights = vec![1.0; samples.len()];
+    // Start: the contour's azimuths, each zenith from a scan with the others at 45 degrees.
+    let mut params: Vec<f64> = Vec::with_capacity(2 * k + 1);
+    for &t in thetas {
+        params.push(t);
+        params.push(45f64.to_radians().min(max_zenith));
+    }
+    params.push(0.2);
+    for j in 0..k {
+        let mut best = (params[2 * j + 1], f64::INFINITY);
+        let mut phi = 0.0;
+        while phi <= max_zenith + 1e-12 {
+            let mut trial = params.clone();
+            trial[2 * j + 1] = phi;
+            let e = rss_at(&trial, &weights);
+            if e < best.1 {
+                best = (phi, e);
+            }
+            phi += 5f64.to_radians();
+        }
+        params[2 * j + 1] = best.0;
+    }
+    let clamp = |p: &mut Vec<f64>| {
+        for j in 0..k {
+            p[2 * j + 1] = p[2 * j + 1].clamp(0.0, max_zenith);
+        }
+        p[2 * k] = p[2 * k].clamp(0.0, MAX_WRAP);
+    };
+    let mut rss = rss_at(&params, &weights);
     for round in 0..3 {
-        for _ in 0..if k == 1 { 1 } else { 3 } {
-            for j in 0..k {
-                let eval = |phi: f64| {
-                    let mut p = phis.clone();
-                    p[j] = phi;
-                    rss_at(&p, &weights)
-                };
-                // The first round scans every zenith; reweighting only moves it a little.
-                let (lo, hi, step) = if round == 0 {
-                    (0.0, max_zenith, 3f64.to_radians())
-                } else {
-                    (
-                        (phis[j] - 6f64.to_radians()).max(0.0),
-                        (phis[j] + 6f64.to_radians()).min(max_zenith),
-                        1f64.to_radians(),
-                    )
-                };
-                let n = ((hi - lo) / step).ceil() as usize;
-                let mut best = (phis[j], eval(phis[j]));
-                for i in 0..=n {
-                    let phi = (lo + i as f64 * step).min(hi);
-                    let e = eval(phi);
-                    if e < best.1 {
-                        best = (phi, e);
+        let mut steps: Vec<f64> = (0..2 * k).map(|_| 6f64.to_radians()).collect();
+        steps.push(0.1);
+        if round > 0 {
+            steps.iter_mut().for_each(|s| *s /= 4.0);
+        }
+        rss = rss_at(&params, &weights);
+        for _ in 0..2000 {
+            let mut improved = false;
+            for i in 0..=2 * k {
+                for sign in [1.0, -1.0] {
+                    let mut trial = params.clone();
+                    trial[i] += sign * steps[i];
+                    clamp(&mut trial);
+                    let e = rss_at(&trial, &weights);
+                    if e < rss * (1.0 - 1e-12) {
+                        rss = e;
+                        params = trial;
+                        improved = true;
+                        break;
                     }
                 }
-                let (mut a, mut b) = ((best.0 - step).max(0.0), (best.0 + step).min(max_zenith));
-                let g = (5f64.sqrt() - 1.0) / 2.0;
-                let (mut x1, mut x2) = (b - g * (b - a), a + g * (b - a));
-                let (mut f1, mut f2) = (eval(x1), eval(x2));
-                while b - a > 0.02f64.to_radians() {
-                    if f1 < f2 {
-                        b = x2;
-                        x2 = x1;
-                        f2 = f1;
-                        x1 = b - g * (b - a);
-                        f1 = eval(x1);
-                    } else {
-                        a = x1;
-                        x1 = x2;
-                        f1 = f2;
-                        x2 = a + g * (b - a);
-                        f2 = eval(x2);
-                    }
+            }
+            if !improved {
+                steps.iter_mut().for_each(|s| *s *= 0.5);
+                if steps[0] < 0.02f64.to_radians() {
+                    break;
                 }
-                let mid = 0.5 * (a + b);
-                phis[j] = if eval(mid) <= best.1 { mid } else { best.0 };
             }
         }
         if round == 2 {
             break;
         }
         // Tukey's biweight on the residuals: highlights and fireflies stop pulling the fit.
-        let dirs: Vec<[f64; 3]> = thetas.iter().zip(&phis).map(|(t, p)| direction(*t, *p)).collect();
-        let (x, _) = shading_fit(samples, &weights, &dirs, |s| s.lum);
+        let dirs: Vec<[f64; 3]> = (0..k).map(|j| direction(params[2 * j], params[2 * j + 1])).collect();
+        let wrap = params[2 * k];
+        let (x, _) = shading_fit(samples, &weights, &dirs, wrap, |s| s.lum);
         let residuals: Vec<f64> = samples
             .iter()
             .map(|s| {
-                let model = x[0] + dirs.iter().zip(&x[1..]).map(|(d, a)| a * dot(s.normal, *d).max(0.0)).sum::<f64>();
+                let model =
+                    x[0] + dirs.iter().zip(&x[1..]).map(|(d, a)| a * wrapped(dot(s.normal, *d), wrap)).sum::<f64>();
                 s.lum - model
             })
             .collect();
@@ -799,7 +719,13 @@ fn fit_zeniths(samples: &[InteriorSample], thetas: &[f64], max_zenith: f64) -> (
         }
         weights = residuals.iter().map(|r| (1.0 - (r / scale).powi(2)).max(0.0).powi(2)).collect();
     }
-    (phis, weights)
+    InteriorFit {
+        thetas: (0..k).map(|j| params[2 * j].rem_euclid(std::f64::consts::TAU)).collect(),
+        phis: (0..k).map(|j| params[2 * j + 1]).collect(),
+        wrap: params[2 * k],
+        weights,
+        rss,
+    }
 }
 
 /// Find the lights. `image` and `matte` must have the same size.
@@ -865,11 +791,41 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
             format!("leaves only {} interior pixels to find the zenith from; the object is too small", interior.len()),
         ));
     }
-    let (phis, weights) = fit_zeniths(&interior, &fit.thetas, s.max_zenith);
-    let dirs: Vec<[f64; 3]> = fit.thetas.iter().zip(&phis).map(|(t, p)| direction(*t, *p)).collect();
+    // The contour proposes up to `chosen + 1` lights; the interior's shading keeps one more
+    // only while it explains the object's shading better by `min_gain`, with every light
+    // at least `min_intensity` of the strongest: a silhouette of uneven thickness can make
+    // one light look like two on the contour alone.
+    let uniform = vec![1.0; interior.len()];
+    let mut best: Option<(InteriorFit, f64)> = None;
+    for contour_fit in &fits[..=chosen] {
+        let candidate = fit_directions(&interior, &contour_fit.thetas, s.max_zenith);
+        let dirs: Vec<[f64; 3]> =
+            candidate.thetas.iter().zip(&candidate.phis).map(|(t, p)| direction(*t, *p)).collect();
+        let (x, plain) = shading_fit(&interior, &uniform, &dirs, candidate.wrap, |smp| smp.lum);
+        let strongest = x[1..].iter().cloned().fold(0.0, f64::max);
+        let strong_enough = x[1..].iter().all(|a| *a >= s.min_intensity * strongest && *a > 0.0);
+        match &best {
+            None => best = Some((candidate, plain)),
+            Some((_, previous)) if strong_enough && plain <= (1.0 - s.min_gain) * previous => {
+                best = Some((candidate, plain))
+            }
+            Some(_) => break,
+        }
+    }
+    let (interior_fit, _) = best.expect("at least one contour fit");
+    tracing::debug!(
+        lights = interior_fit.thetas.len(),
+        wrap = interior_fit.wrap,
+        rss = interior_fit.rss,
+        "interior fit"
+    );
+    let weights = &interior_fit.weights;
+    let wrap = interior_fit.wrap;
+    let dirs: Vec<[f64; 3]> =
+        interior_fit.thetas.iter().zip(&interior_fit.phis).map(|(t, p)| direction(*t, *p)).collect();
     let per_channel: Vec<Vec<f64>> =
-        (0..3).map(|ch| shading_fit(&interior, &weights, &dirs, |smp| smp.rgb[ch]).0[1..].to_vec()).collect();
-    let lum_amps = shading_fit(&interior, &weights, &dirs, |smp| smp.lum).0[1..].to_vec();
+        (0..3).map(|ch| shading_fit(&interior, weights, &dirs, wrap, |smp| smp.rgb[ch]).0[1..].to_vec()).collect();
+    let lum_amps = shading_fit(&interior, weights, &dirs, wrap, |smp| smp.lum).0[1..].to_vec();
     let mut lights: Vec<Light> = dirs
         .iter()
         .enumerate()
@@ -918,8 +874,9 @@ impl Node for DetectLights {
          luminance gives each light's azimuth and how many lights there are (one more is kept while it cuts \
          the residual of a fit of clamped, wrapped cosine lobes to the contour luminance by `min_gain`, is at \
          least `min_intensity` of the strongest and `min_separation` degrees from the others); then the \
-         zenith of each light comes from a robust fit of Lambertian shading plus ambient to the interior's \
-         luminance, on the normals of a convex dome raised on the matte. Outputs unit directions towards the \
+         direction of each light (zenith, and the azimuth refined) comes from a robust fit of wrapped Lambertian \
+         shading plus ambient to the interior's luminance, on the normals of the matte's smooth inflation (an \
+         object as deep as it is narrow), which keeps an extra light only where the interior needs it too. Outputs unit directions towards the \
          lights (x right, y up, z towards the camera) and relative RGB intensities, the strongest light's \
          luminance 1; one light comes out white, since a single image cannot tell the albedo from the \
          lights' common colour. Assumes distant lights, an orthographic view, a globally convex object \
@@ -929,7 +886,7 @@ impl Node for DetectLights {
          photograph."
     }
     fn version(&self) -> u32 {
-        1
+        2
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![

@@ -8,25 +8,27 @@
 //! 2. Base layer `base` = bilateral filter of L, sigma_spatial times the object width in
 //!    pixels, sigma_intensity times `lrange` ([`super::bilateral`]); detail layer
 //!    `detail` = (L - base) / lrange.
-//! 3. Bas-relief choice: luminance says "dark is deep" [KRFB06] only up to a reversal of
+//! 3. The silhouette's inflation: `q` = h / max h with h the smooth Poisson inflation of
+//!    the matte ([`super::inflation`]): 1 at the deepest point, falling to 0 on the
+//!    silhouette, with no crease along the medial axis.
+//! 4. Bas-relief choice: luminance says "dark is deep" [KRFB06] only up to a reversal of
 //!    the whole signal. The reading kept is the one in which the base is brighter inside
-//!    than at the contour (its correlation with the distance to the contour is >= 0),
-//!    which is what global convexity asks; otherwise base and detail are negated.
-//! 4. Inflation (the reshaping spline): with `u` = distance to the contour over its maximum
-//!    and `b` = base rescaled to [0, 1] over the matte,
-//!    `t = u (1 - shading + shading b)` rescaled to a maximum of 1, and
-//!    `B = (t (2 - t))^(1 / (2 inflation))`.
-//!    At inflation 1 this is a circular arc in `t`, so a uniformly lit disc becomes a
-//!    hemisphere: the silhouette rises vertically from z = 0, the top is flat. A larger
-//!    inflation swells the object towards a box, a smaller one flattens it towards a
-//!    paraboloid (0.5) and a cone (below). The luminance shifts the bulge towards the
-//!    brighter side by at most `shading` of the height, and contour pixels (u = 0) stay on
-//!    z = 0 whatever the shading.
-//! 5. Depth `z = depth_scale (base_weight B + detail_weight detail B)`. The detail rides on
-//!    the inflated base (scaled by B) so that it too vanishes on the contour, which the
-//!    paper's assumption that contour pixels lie on z = 0 requires. The default
-//!    depth_scale makes a sphere's recovered depth about half its width, as a real sphere's.
-//! 6. If the depth is still lower inside than on the contour on average, it is negated.
+//!    than at the contour (its correlation with `q` is >= 0), which is what global
+//!    convexity asks; otherwise base and detail are negated.
+//! 5. Inflation (the reshaping spline): with `b` = base rescaled to [0, 1] over the matte,
+//!    `t = q (1 - shading + shading b)` rescaled to a maximum of 1, and
+//!    `B = t^(1 / (2 inflation))`. At inflation 1 and shading 0 this is exactly the
+//!    hemisphere over a disc and the ellipsoid over an ellipse (square root of the Poisson
+//!    solution); a larger inflation swells the object towards a box, a smaller one flattens
+//!    it towards a paraboloid (0.5) and a cone (below). The luminance shifts the bulge
+//!    towards the brighter side by at most `shading` of the height.
+//! 6. Depth `z = depth_scale D B (1 + detail_weight / base_weight detail)`, with D the depth
+//!    that makes the object as deep as its outline is narrow (the minor axis of its second
+//!    moments; exact for a sphere and for a prolate ellipsoid seen side on). The detail
+//!    rides on the inflated base (scaled by B), so it vanishes on the silhouette, which
+//!    lies on z = 0 as the paper assumes.
+//! 7. Normals by the chain rule from the smooth fields (q, the base and the detail), not by
+//!    differencing z, whose square-root rise at the silhouette differences badly.
 //!
 //! Distances are in object widths (the larger side of the matte's bounding box), the
 //! paper's normalisation: `pixel_size` = 1 / width in pixels.
@@ -34,11 +36,12 @@
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{
     luminance, DistanceUnit, Grid, Image, ImageValue, Mask, MaskValue, Node, NodeError, ParamSpec, Params, PortSpec,
-    RunContext, ScalarMap, Surface, Value, ValueType,
+    NormalMap, RunContext, ScalarMap, Surface, Value, ValueType,
 };
 use serde::Deserialize;
 
 use super::bilateral::bilateral;
+use super::inflation;
 
 pub struct DepthLayers;
 
@@ -59,11 +62,8 @@ impl P {
         super::positive_up_to("sigma_intensity", self.sigma_intensity, 10.0)?;
         super::in_range("inflation", self.inflation, 0.05, 20.0)?;
         super::in_range("shading", self.shading, 0.0, 1.0)?;
-        super::in_range("base_weight", self.base_weight, 0.0, 10.0)?;
+        super::positive_up_to("base_weight", self.base_weight, 10.0)?;
         super::in_range("detail_weight", self.detail_weight, 0.0, 10.0)?;
-        if self.base_weight + self.detail_weight <= 0.0 {
-            return Err(NodeError::param("base_weight", "base_weight and detail_weight cannot both be 0"));
-        }
         super::positive_up_to("depth_scale", self.depth_scale, 100.0)
     }
 }
@@ -72,6 +72,7 @@ impl P {
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) struct Estimate {
     pub depth: ScalarMap,
+    pub normals: NormalMap,
     pub width_px: usize,
     /// The luminance signal was negated to keep the object convex (step 3).
     pub reversed: bool,
@@ -107,21 +108,26 @@ pub(crate) fn estimate(image: &Image, matte: &Mask, p: &P) -> Result<Estimate, N
     let lrange = hi - lo;
     // A flat image carries no shading: the shape is the inflated silhouette alone.
     let flat = lrange.is_nan() || lrange <= 1e-12 * hi.abs().max(1e-30);
-    let base = if flat {
+    // Neither layer is used with both weights at 0: skip the filter.
+    let unused = p.shading == 0.0 && p.detail_weight == 0.0;
+    let base = if flat || unused {
         lum.clone()
     } else {
         bilateral(&lum, &matte.data, w, h, p.sigma_spatial * width_px as f64, p.sigma_intensity * lrange)
     };
     let mut detail = vec![0f64; w * h];
-    if !flat {
+    if !flat && !unused {
         for &i in &obj {
             detail[i] = (lum[i] - base[i]) as f64 / lrange;
         }
     }
 
-    let dist = super::contour_distance(matte);
-    let dmax = obj.iter().map(|&i| dist.data[i] as f64).fold(0.0, f64::max);
-    let u: Vec<f64> = (0..w * h).map(|i| if dmax > 0.0 { dist.data[i] as f64 / dmax } else { 0.0 }).collect();
+    let field = inflation::poisson(matte);
+    let hmax = obj.iter().map(|&i| field[i]).fold(0.0, f64::max);
+    if !(hmax.is_finite() && hmax > 0.0) {
+        return Err(NodeError::input("matte", "the object has no interior to inflate; check the matte"));
+    }
+    let q: Vec<f64> = field.iter().map(|v| v / hmax).collect();
 
     let (blo, bhi) = obj
         .iter()
@@ -134,8 +140,8 @@ pub(crate) fn estimate(image: &Image, matte: &Mask, p: &P) -> Result<Estimate, N
     }
     let reversed = {
         let bs: Vec<f64> = obj.iter().map(|&i| b[i]).collect();
-        let us: Vec<f64> = obj.iter().map(|&i| u[i]).collect();
-        correlation(&bs, &us) < 0.0
+        let qs: Vec<f64> = obj.iter().map(|&i| q[i]).collect();
+        correlation(&bs, &qs) < 0.0
     };
     if reversed {
         for &i in &obj {
@@ -144,40 +150,85 @@ pub(crate) fn estimate(image: &Image, matte: &Mask, p: &P) -> Result<Estimate, N
         }
     }
 
-    let mut t: Vec<f64> = vec![0.0; w * h];
-    for &i in &obj {
-        t[i] = u[i] * (1.0 - p.shading + p.shading * b[i]);
-    }
-    let tmax = obj.iter().map(|&i| t[i]).fold(0.0, f64::max);
+    // The tilt towards the bright side: q scaled by 1 - shading + shading b, renormalised.
+    let tilt: Vec<f64> = (0..w * h).map(|i| 1.0 - p.shading + p.shading * b[i]).collect();
+    let tmax = obj.iter().map(|&i| q[i] * tilt[i]).fold(0.0, f64::max).max(1e-300);
     let exponent = 1.0 / (2.0 * p.inflation);
-    let mut depth = vec![0f32; w * h];
-    for &i in &obj {
-        let tn = if tmax > 0.0 { (t[i] / tmax).clamp(0.0, 1.0) } else { 0.0 };
-        let inflated = (tn * (2.0 - tn)).powf(exponent);
-        depth[i] = (p.depth_scale * inflated * (p.base_weight + p.detail_weight * detail[i])) as f32;
-    }
+    let relief = p.detail_weight / p.base_weight;
+    let aspect = inflation::aspect_ratio(matte);
+    // The silhouette's depth in pixels: as deep as the outline is narrow (module doc of
+    // `inflation`), times depth_scale.
+    let top_px = p.depth_scale * (inflation::depth_factor(aspect) * hmax).sqrt();
 
-    let contour = super::contour(matte);
-    let mean = |pick: &dyn Fn(usize) -> bool| {
-        let v: Vec<f64> = obj.iter().filter(|&&i| pick(i)).map(|&i| depth[i] as f64).collect();
-        if v.is_empty() {
-            0.0
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
-    if mean(&|i| !contour[i]) < mean(&|i| contour[i]) {
-        depth.iter_mut().for_each(|z| *z = -*z);
+    let grad_q = gradient(&q, matte, true);
+    let grad_b = gradient(&b, matte, false);
+    let grad_d = gradient(&detail, matte, false);
+    let mut depth = vec![0f32; w * h];
+    let mut normals = vec![[0f32; 3]; w * h];
+    for &i in &obj {
+        let qn = (q[i] * tilt[i] / tmax).max(1e-300);
+        let base_height = qn.powf(exponent);
+        let m = 1.0 + relief * detail[i];
+        depth[i] = (top_px * base_height * m / width_px as f64) as f32;
+        // z = top B(qn) m, differentiated by the chain rule, in pixels per pixel.
+        let d_b = exponent * base_height / qn;
+        let grad = [0, 1].map(|a| {
+            let d_qn = (grad_q[i][a] * tilt[i] + q[i] * p.shading * grad_b[i][a]) / tmax;
+            top_px * (d_b * d_qn * m + base_height * relief * grad_d[i][a])
+        });
+        let len = (grad[0] * grad[0] + grad[1] * grad[1] + 1.0).sqrt();
+        normals[i] = [(-grad[0] / len) as f32, (-grad[1] / len) as f32, (1.0 / len) as f32];
     }
-    if let Some(&i) = obj.iter().find(|&&i| !depth[i].is_finite()) {
+    if let Some(&i) = obj.iter().find(|&&i| !depth[i].is_finite() || !normals[i].iter().all(|v| v.is_finite())) {
         return Err(NodeError::new(format!(
             "the depth at (row {}, col {}) is not a finite number; check the image's range",
             i / w,
             i % w
         )));
     }
-    tracing::debug!(width_px, reversed, flat, "depth from base and detail layers");
-    Ok(Estimate { depth: Grid::from_vec(w, h, depth), width_px, reversed })
+    tracing::debug!(width_px, reversed, flat, aspect, "depth from base and detail layers");
+    Ok(Estimate {
+        depth: Grid::from_vec(w, h, depth),
+        normals: NormalMap(Grid::from_vec(w, h, normals)),
+        width_px,
+        reversed,
+    })
+}
+
+/// The gradient (d/dx, d/dy) of a field over the object pixels, in units per pixel, y up:
+/// central differences, one-sided where a neighbour is off the object. With
+/// `zero_outside`, background neighbours count as 0 (a field with that boundary value
+/// there, as the Poisson solution), so the differences stay central everywhere.
+fn gradient(field: &[f64], matte: &Mask, zero_outside: bool) -> Vec<[f64; 2]> {
+    let (w, h) = (matte.width, matte.height);
+    let value = |r: isize, c: isize| -> Option<f64> {
+        if r < 0 || c < 0 || r as usize >= h || c as usize >= w {
+            return zero_outside.then_some(0.0);
+        }
+        let i = r as usize * w + c as usize;
+        if matte.data[i] {
+            Some(field[i])
+        } else {
+            zero_outside.then_some(0.0)
+        }
+    };
+    let slope = |a: Option<f64>, here: f64, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) => (b - a) / 2.0,
+        (Some(a), None) => here - a,
+        (None, Some(b)) => b - here,
+        (None, None) => 0.0,
+    };
+    (0..w * h)
+        .map(|i| {
+            if !matte.data[i] {
+                return [0.0; 2];
+            }
+            let (r, c) = ((i / w) as isize, (i % w) as isize);
+            let here = field[i];
+            // Row 0 is the top: +y is the row above.
+            [slope(value(r, c - 1), here, value(r, c + 1)), slope(value(r + 1, c), here, value(r - 1, c))]
+        })
+        .collect()
 }
 
 impl Node for DepthLayers {
@@ -188,17 +239,19 @@ impl Node for DepthLayers {
     fn doc(&self) -> &'static str {
         "Depth and normals from a single image (Section 4, after [KRFB06]): the luminance over the matte is split by \
          a bilateral filter (sigma_spatial of the object width, sigma_intensity of the luminance range) into a base \
-         layer and a detail layer; the base is inflated against the distance to the contour, \
-         B = (t (2 - t))^(1 / (2 inflation)) with t the distance to the contour (1 at the deepest pixel) tilted by \
-         the normalised base (`shading`), so contour pixels lie on z = 0 and the interior bulges; the depth is \
-         depth_scale (base_weight B + detail_weight detail B), with the luminance signal reversed if needed to keep \
-         the object globally convex (the bas-relief ambiguity). Normals come from the depth by central differences. \
-         Assumes an orthographic view, a globally convex object whose contour lies on the image plane, \"dark is \
-         deep\" shading, and a back that mirrors the front through z = 0. Distances are in object widths."
+         layer and a detail layer; the silhouette is inflated smoothly (the square root of the Poisson solution \
+         -lap h = 1 on the matte, exact for a sphere and for an ellipsoid as deep as its outline is narrow, with no \
+         crease along the medial axis), B = t^(1 / (2 inflation)) with t = h / max h tilted by the normalised base \
+         (`shading`), so the silhouette lies on z = 0 and the interior bulges; the depth is depth_scale D B (1 + \
+         detail_weight / base_weight detail), D the depth of an object as deep as its outline's minor axis, with the \
+         luminance signal reversed if needed to keep the object globally convex (the bas-relief ambiguity). Normals \
+         come from the smooth fields by the chain rule. Assumes an orthographic view, a globally convex object as \
+         deep as it is narrow, whose silhouette lies on the image plane, \"dark is deep\" shading, and a back that \
+         mirrors the front through z = 0. Distances are in object widths."
     }
 
     fn version(&self) -> u32 {
-        1
+        2
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -235,21 +288,27 @@ impl Node for DepthLayers {
             ParamSpec::float(
                 "inflation",
                 1.0,
-                "exponent of the inflation curve B = (t (2 - t))^(1 / (2 inflation)): 1 = circular (a disc becomes a \
-                 hemisphere), larger = more swollen, 0.5 = parabolic",
+                "exponent of the inflation curve B = t^(1 / (2 inflation)): 1 = the square root of the Poisson \
+                 inflation (a disc becomes a hemisphere), larger = more swollen, 0.5 = parabolic",
             ),
             ParamSpec::float(
                 "shading",
-                0.3,
-                "how much the base layer tilts the inflated shape towards its bright side, 0 (silhouette only) to 1",
+                0.0,
+                "how much the base layer tilts the inflated shape towards its bright side, 0 (silhouette only) to 1; \
+                 0 by default: on translucent objects the bright side is the lit side, not the near one",
             ),
             ParamSpec::float("base_weight", 0.8, "weight of the inflated base layer (paper: 0.8)"),
-            ParamSpec::float("detail_weight", 0.2, "weight of the detail layer (paper: 0.2)"),
+            ParamSpec::float(
+                "detail_weight",
+                0.0,
+                "weight of the detail layer (paper: 0.2); 0 by default: subsurface light blurs the shading, and what \
+                 detail is left is mostly noise; raise it for objects with a surface relief",
+            ),
             ParamSpec::float(
                 "depth_scale",
-                0.57,
-                "height of the inflated base per unit weight, in object widths; 0.57 with the default weights makes \
-                 a sphere about half as deep as it is wide, like a real one",
+                1.0,
+                "depth of the inflated base relative to an object as deep as its outline is narrow (the minor axis of \
+                 the matte's second moments): 1 makes a sphere a sphere and an ellipse a prolate ellipsoid",
             ),
         ]
     }
@@ -269,8 +328,7 @@ impl Node for DepthLayers {
         };
         let est = estimate(&image, matte, &p)?;
         let pixel_size = 1.0 / est.width_px as f64;
-        let normals = super::normals_from_depth(&est.depth, matte, pixel_size);
-        let surface = Surface::mirrored(DistanceUnit::ObjectWidth, pixel_size, matte.clone(), est.depth, normals);
+        let surface = Surface::mirrored(DistanceUnit::ObjectWidth, pixel_size, matte.clone(), est.depth, est.normals);
         Ok(Outputs::from([("surface".to_string(), Value::Surface(surface))]))
     }
 }
@@ -338,14 +396,16 @@ mod tests {
                 est.reversed
             );
             assert!(r >= 0.9, "{case}: r = {r}");
-            assert!(median < 15.0, "{case}: {median}");
+            assert!(median < 3.0, "{case}: {median}");
             assert_eq!(s.unit, DistanceUnit::ObjectWidth);
             assert!((s.pixel_size - 1.0 / est.width_px as f64).abs() < 1e-12);
             assert!((0.4..0.6).contains(&top), "{case}: {top}");
             assert!(bulge(&s.front_depth, &matte) > 0.2);
             assert_surface_is_sound(&s);
+            // The silhouette lies on z = 0: contour pixel centres, half a pixel inside it, are
+            // low (a sphere's rise steeply there).
             let c = super::super::contour(&matte);
-            assert!((0..matte.len()).filter(|&p| c[p]).all(|p| s.front_depth.data[p] == 0.0));
+            assert!((0..matte.len()).filter(|&p| c[p]).all(|p| s.front_depth.data[p] < 0.12), "{case}");
             if case == "marble-sphere-key" {
                 write_depth_png(&s.front_depth, &matte, std::path::Path::new("/tmp/depth_layers-marble-sphere.png"));
             }
@@ -371,7 +431,7 @@ mod tests {
                 assert!(!upright.reversed && flipped.reversed, "{name}");
                 assert!(bulge(&flipped.depth, &matte) > 0.2, "{name}");
                 assert!(flipped.depth.data.iter().all(|&z| z >= 0.0), "{name}");
-                if shading == defaults().shading {
+                if shading == 0.3 {
                     assert!(r1 >= 0.9, "{name}: {r1}");
                 }
                 // Reversing undoes the inversion: the two readings agree.
@@ -398,7 +458,7 @@ mod tests {
         // Lit from the upper left, "dark is deep" lifts the upper left; the silhouette
         // alone is centred.
         let (matte, _, _, image) = sphere(160, 1.0, 60.0, [-0.6, 0.6, 0.53]);
-        let layers = estimate(&image, &matte, &defaults()).unwrap();
+        let layers = estimate(&image, &matte, &P { shading: 0.3, ..defaults() }).unwrap();
         let (dome, _) = super::super::silhouette_depth::dome(&matte, 1.0).unwrap();
         let [dx, dy] = centroid(&dome, &matte);
         assert!(dx.abs() < 0.1 && dy.abs() < 0.1, "{dx} {dy}");
@@ -420,8 +480,9 @@ mod tests {
             let g = 0.2 * (-((x - 20.0).powi(2) + y * y) / (2.0 * 2.0 * 2.0)).exp() as f32;
             spotted.data[p] = spotted.data[p].map(|c| c + g);
         }
-        let plain = estimate(&image, &matte, &defaults()).unwrap();
-        let bumpy = estimate(&spotted, &matte, &defaults()).unwrap();
+        let relief = P { detail_weight: 0.2, ..defaults() };
+        let plain = estimate(&image, &matte, &relief).unwrap();
+        let bumpy = estimate(&spotted, &matte, &relief).unwrap();
         let rise = |x: f64, y: f64| {
             let p = (0..matte.len()).find(|&p| matte.pixel_center(p, 1.0) == [x, y]).unwrap();
             (bumpy.depth.data[p] - plain.depth.data[p]) as f64
@@ -430,7 +491,7 @@ mod tests {
         println!("relief of a bright spot: {at:.4} object widths on it, {away:.4} across the object");
         assert!(at > 0.005 && away.abs() < at / 4.0, "{at} {away}");
         // Without the detail layer the spot barely shows.
-        let smooth = P { detail_weight: 0.0, ..defaults() };
+        let smooth = defaults();
         let (p0, p1) = (estimate(&image, &matte, &smooth).unwrap(), estimate(&spotted, &matte, &smooth).unwrap());
         let p = (0..matte.len()).find(|&p| matte.pixel_center(p, 1.0) == [20.5, 0.5]).unwrap();
         assert!(((p1.depth.data[p] - p0.depth.data[p]) as f64).abs() < at / 3.0);
@@ -442,8 +503,20 @@ mod tests {
         let alone = surface_of(&run(&DepthLayers, &[], vec![("matte", matte.clone().into())]).unwrap());
         let flat = surface_of(&run(&DepthLayers, &[], inputs(&Image::filled(90, 90, [0.4; 3]), &matte)).unwrap());
         assert_eq!(alone, flat);
-        let (dome, _) = super::super::silhouette_depth::dome(&matte, 1.0).unwrap();
-        assert!(pearson(&alone.front_depth, &dome, &matte) > 0.99999);
+        // A disc inflates to the hemisphere, without the crease at the centre that a dome
+        // over the distance to the contour has.
+        let hemisphere = Grid::from_vec(
+            90,
+            90,
+            (0..matte.len())
+                .map(|p| {
+                    let [x, y] = matte.pixel_center(p, 1.0);
+                    (900.0 - x * x - y * y).max(0.0).sqrt() as f32
+                })
+                .collect(),
+        );
+        let r = pearson(&alone.front_depth, &hemisphere, &matte);
+        assert!(r > 0.999, "{r}");
         // More inflation swells the shape: higher everywhere between the contour and the top.
         let fat = estimate(&Image::filled(90, 90, [0.4; 3]), &matte, &P { inflation: 3.0, ..defaults() }).unwrap();
         let c = super::super::contour(&matte);

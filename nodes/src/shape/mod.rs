@@ -18,6 +18,7 @@ use bssrdf_api::{Grid, Image, Mask, NodeError, NormalMap, Params, Registry, Scal
 pub mod bilateral;
 pub mod depth_from_file;
 pub mod depth_layers;
+pub(crate) mod inflation;
 pub mod silhouette_depth;
 
 pub fn register(registry: &mut Registry) {
