@@ -3,7 +3,8 @@
 //!
 //! - [`render`]: L_i of Eq. 3 over all pairs of object pixels, through the shared pair kernel.
 //! - [`dipole_profile`]: the classical dipole as a profile, from a measured material.
-//! - [`analytic_surface`]: a sphere or ellipsoid with exact depth and normals.
+//! - [`analytic_surface`]: a smooth convex shape (sphere, ellipsoid, capsule, superellipsoid,
+//!   egg), turned by three angles, with exact front and back depth and normals.
 //! - [`known_light`]: one distant light.
 //! - [`merge_lights`]: one light set from two, for several known lights.
 //! - [`composite`]: a render put into a photograph through its matte (material transfer).
