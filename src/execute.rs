@@ -9,6 +9,15 @@
 //! 3. Must-run nodes run on rayon as soon as their inputs are ready; each result is stored
 //!    in the cache when it is produced. A failing node stops its dependents, not the others.
 //!
+//! Warnings are part of a result. A node's own warnings ([`RunContext::warn`]) are stored
+//! in its entry together with those of the nodes upstream of it, by key: a node's warnings
+//! follow from its key as its values do. Each result that is made or read carries its
+//! node's and its upstream nodes' warnings, so every needed node's warnings are known
+//! whether it ran, was loaded, or was neither (a cached node nobody reads, or one removed
+//! by gc: some node downstream of it was loaded). The run's list, [`RunReport::warnings`],
+//! takes each needed node's warnings in topological order; a kind that asks
+//! ([`bssrdf_api::Node::reads_upstream_warnings`]) is given those of its upstream nodes.
+//!
 //! Every decision is recorded as an [`Event`], so tests can assert what ran and in which
 //! order, and `run.json` is built from the same record.
 
@@ -17,11 +26,11 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use bssrdf_api::{RunContext, Value};
+use bssrdf_api::{RunContext, Value, Warning};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::key::{plan_keys, Fingerprint, Key};
-use crate::store::{Miss, Store, StoredOutputs};
+use crate::store::{Entry, KeyedWarnings, Miss, Store, StoredOutputs};
 use crate::validate::Plan;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -58,10 +67,16 @@ pub struct RunReport {
     pub graph: String,
     pub seconds: f64,
     pub nodes: Vec<NodeReport>,
+    /// The warnings of the needed nodes, ran or cached, in the topological order of `nodes`
+    /// (each node's in the order it reported them). In a failed run, also those of the
+    /// failing nodes.
+    pub warnings: Vec<Warning>,
     #[serde(skip)]
     pub events: Vec<Event>,
+    /// Problems of the cache itself (a damaged entry recomputed, an entry that could not be
+    /// written), for the command line; not part of any result.
     #[serde(skip)]
-    pub warnings: Vec<String>,
+    pub cache_warnings: Vec<String>,
 }
 
 impl RunReport {
@@ -117,7 +132,7 @@ impl RunOutput {
 struct Shared<'a> {
     plan: &'a Plan,
     store: Option<&'a Store>,
-    values: Vec<Mutex<Option<Arc<Shelf>>>>,
+    values: Vec<Mutex<Option<Arc<Made>>>>,
     remaining: Vec<AtomicUsize>,
     must_run: Vec<bool>,
     keys: &'a [Key],
@@ -125,7 +140,9 @@ struct Shared<'a> {
     events: Mutex<Vec<Event>>,
     seconds: Vec<Mutex<f64>>,
     errors: Mutex<Vec<String>>,
-    warnings: Mutex<Vec<String>>,
+    /// Warnings of nodes that failed: in the run's report, in no entry.
+    failed_warnings: Mutex<BTreeMap<usize, Vec<String>>>,
+    cache_warnings: Mutex<Vec<String>>,
     overall: Option<ProgressBar>,
     multi: Option<MultiProgress>,
 }
@@ -145,9 +162,9 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
     let targets: BTreeSet<usize> = plan.targets.iter().map(|t| t.0).collect();
     let mut must_run = vec![false; n];
     let mut broken = vec![false; n];
-    let mut values: Vec<Option<Arc<Shelf>>> = vec![None; n];
+    let mut values: Vec<Option<Arc<Made>>> = vec![None; n];
     let mut events = Vec::new();
-    let mut warnings = Vec::new();
+    let mut cache_warnings = Vec::new();
     let mut load_seconds = vec![0.0; n];
 
     // A node runs when its value is wanted (a target, or read by a node that runs) and the
@@ -165,7 +182,7 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
             break;
         }
         let store = options.store.expect("only cached nodes are loaded");
-        let loaded: Vec<(usize, f64, Result<StoredOutputs, Miss>)> = rayon_map(&wanted, |&i| {
+        let loaded: Vec<(usize, f64, Result<Entry, Miss>)> = rayon_map(&wanted, |&i| {
             let t = Instant::now();
             let r = store.get(&keys[i]);
             (i, t.elapsed().as_secs_f64(), r)
@@ -173,20 +190,25 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
         for (i, secs, result) in loaded {
             let id = &plan.nodes[i].id;
             match result {
-                Ok(v) => {
-                    values[i] = Some(Arc::new(shelve(v)));
+                Ok(entry) => {
+                    values[i] = Some(Arc::new(Made::from_entry(keys[i], entry)));
                     load_seconds[i] = secs;
                     events.push(Event::Loaded(id.clone()));
                 }
                 Err(Miss::Corrupt(why)) => {
                     let msg = format!("node `{id}`: {why}; removed it and recomputing");
                     tracing::warn!("{msg}");
-                    warnings.push(msg);
+                    cache_warnings.push(msg);
                     events.push(Event::Corrupt(id.clone()));
                     broken[i] = true;
                 }
                 // Removed by a concurrent gc since the check: recompute.
                 Err(Miss::Absent) => broken[i] = true,
+                // Replaced by an older version of bssrdf since the check: recompute.
+                Err(Miss::Outdated) => {
+                    tracing::debug!("node `{id}`: cache entry in an older format; recomputing");
+                    broken[i] = true;
+                }
             }
         }
     }
@@ -210,7 +232,8 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
         events: Mutex::new(events),
         seconds: load_seconds.into_iter().map(Mutex::new).collect(),
         errors: Mutex::new(Vec::new()),
-        warnings: Mutex::new(warnings),
+        failed_warnings: Mutex::new(BTreeMap::new()),
+        cache_warnings: Mutex::new(cache_warnings),
         overall,
         multi,
     };
@@ -226,6 +249,23 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
         bar.finish_and_clear();
     }
 
+    let values: Vec<Option<Arc<Made>>> =
+        shared.values.into_iter().map(|m| m.into_inner().expect("no panics while locked")).collect();
+    // Every result made or read knows the warnings of its node and of those upstream.
+    let mut known = KeyedWarnings::new();
+    for made in values.iter().flatten() {
+        known.extend(made.warned.iter().map(|(k, w)| (*k, w.clone())));
+    }
+    let failed_warnings = shared.failed_warnings.into_inner().expect("no panics while locked");
+    let warnings = plan
+        .order
+        .iter()
+        .filter(|&&i| needed[i])
+        .flat_map(|&i| {
+            let messages = known.get(&keys[i]).or_else(|| failed_warnings.get(&i));
+            messages.into_iter().flatten().map(move |m| Warning { node: plan.nodes[i].id.clone(), message: m.clone() })
+        })
+        .collect();
     let report = RunReport {
         graph: plan.graph_path.display().to_string(),
         seconds: started.elapsed().as_secs_f64(),
@@ -241,19 +281,18 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
                 key: keys[i].hex(),
             })
             .collect(),
+        warnings,
         events: shared.events.into_inner().expect("no panics while locked"),
-        warnings: shared.warnings.into_inner().expect("no panics while locked"),
+        cache_warnings: shared.cache_warnings.into_inner().expect("no panics while locked"),
     };
     let errors = shared.errors.into_inner().expect("no panics while locked");
     if !errors.is_empty() {
         return Err(RunError { messages: errors, report: Box::new(report) });
     }
-    let values: Vec<Option<Arc<Shelf>>> =
-        shared.values.into_iter().map(|m| m.into_inner().expect("no panics while locked")).collect();
     let mut out = Vec::new();
     for (i, port) in &plan.targets {
-        let outputs = values[*i].as_ref().expect("every target has run or loaded");
-        match outputs.get(port) {
+        let made = values[*i].as_ref().expect("every target has run or loaded");
+        match made.values.get(port) {
             Some(v) => {
                 out.push(Target { index: *i, node: plan.nodes[*i].id.clone(), port: port.clone(), value: v.clone() })
             }
@@ -285,15 +324,32 @@ fn run_node<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
         bar
     });
     let mut inputs = BTreeMap::new();
+    // The warnings of every node upstream, by key: what each input's result carries.
+    let mut upstream = KeyedWarnings::new();
     for (port, (up, up_port)) in &node.inputs {
-        let outputs = shared.values[*up].lock().expect("no panics while locked").clone();
-        if let Some(v) = outputs.as_ref().and_then(|o| o.get(up_port)) {
-            inputs.insert(port.clone(), v.clone());
+        let made = shared.values[*up].lock().expect("no panics while locked").clone();
+        if let Some(made) = made {
+            if let Some(v) = made.values.get(up_port) {
+                inputs.insert(port.clone(), v.clone());
+            }
+            upstream.extend(made.warned.iter().map(|(k, w)| (*k, w.clone())));
         }
     }
+    let shown: Vec<Warning> = if node.kind.reads_upstream_warnings() {
+        plan.upstream(i)
+            .into_iter()
+            .flat_map(|u| {
+                let messages = upstream.get(&shared.keys[u]).into_iter().flatten();
+                messages.map(move |m| Warning { node: plan.nodes[u].id.clone(), message: m.clone() })
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     let t = Instant::now();
-    let ctx = RunContext { node_id: &node.id, params: &node.params, inputs: &inputs };
+    let ctx = RunContext::new(&node.id, &node.params, &inputs).with_upstream_warnings(&shown);
     let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.kind.run(&ctx)));
+    let own = ctx.into_warnings();
     let secs = t.elapsed().as_secs_f64();
     if let Some(bar) = spinner {
         bar.finish_and_clear();
@@ -314,15 +370,16 @@ fn run_node<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
     match outcome {
         Ok(outputs) => {
             if let Some(store) = shared.store {
-                if let Err(e) = store.put(&shared.keys[i], &outputs) {
+                if let Err(e) = store.put(&shared.keys[i], &outputs, &own, &upstream) {
                     let msg = format!("node {label}: could not write its cache entry: {e}");
                     tracing::warn!("{msg}");
-                    shared.warnings.lock().expect("no panics while locked").push(msg);
+                    shared.cache_warnings.lock().expect("no panics while locked").push(msg);
                 }
                 let _ = store.save_fingerprint(&plan.graph_path, &node.id, &shared.prints[i]);
             }
             tracing::debug!("ran {label} in {secs:.3} s");
-            *shared.values[i].lock().expect("no panics while locked") = Some(Arc::new(shelve(outputs)));
+            let made = Made::new(shelve(outputs), upstream, shared.keys[i], own);
+            *shared.values[i].lock().expect("no panics while locked") = Some(Arc::new(made));
             shared.events.lock().expect("no panics while locked").push(Event::Finished(node.id.clone()));
             if let Some(bar) = &shared.overall {
                 bar.inc(1);
@@ -336,6 +393,9 @@ fn run_node<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
         Err(msg) => {
             shared.events.lock().expect("no panics while locked").push(Event::Failed(node.id.clone()));
             shared.errors.lock().expect("no panics while locked").push(msg);
+            if !own.is_empty() {
+                shared.failed_warnings.lock().expect("no panics while locked").insert(i, own);
+            }
         }
     }
 }
@@ -380,6 +440,27 @@ fn progress_bars(enabled: bool, count: usize) -> (Option<MultiProgress>, Option<
 
 /// Output values by port, shared without copying between the nodes that read them.
 type Shelf = BTreeMap<String, Arc<Value>>;
+
+/// A node's result, made or read from the cache.
+struct Made {
+    values: Shelf,
+    /// The warnings of the node and of the nodes upstream of it, by key (only those that
+    /// reported any).
+    warned: KeyedWarnings,
+}
+
+impl Made {
+    fn new(values: Shelf, mut upstream: KeyedWarnings, key: Key, own: Vec<String>) -> Made {
+        if !own.is_empty() {
+            upstream.insert(key, own);
+        }
+        Made { values, warned: upstream }
+    }
+
+    fn from_entry(key: Key, entry: Entry) -> Made {
+        Made::new(shelve(entry.outputs), entry.upstream, key, entry.warnings)
+    }
+}
 
 fn shelve(outputs: StoredOutputs) -> Shelf {
     outputs.into_iter().map(|(k, v)| (k, Arc::new(v))).collect()

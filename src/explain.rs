@@ -2,7 +2,7 @@
 //! why, compared with the fingerprint of its last run (cargo's `[DIRTY]` style).
 
 use crate::key::{plan_keys, Fingerprint};
-use crate::store::Store;
+use crate::store::{EntryState, Store};
 use crate::validate::Plan;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -32,7 +32,12 @@ pub fn explain(plan: &Plan, store: Option<&Store>) -> Vec<Verdict> {
                 },
             }
             if reasons.is_empty() {
-                reasons.push("its cache entry is missing (removed by gc or never written)".to_string());
+                reasons.push(match store.map(|s| s.state(&keys[i])) {
+                    Some(EntryState::Outdated) => {
+                        "its cache entry is in an older format (written by an older bssrdf)".to_string()
+                    }
+                    _ => "its cache entry is missing (removed by gc or never written)".to_string(),
+                });
             }
         }
         out.push(Verdict { id: node.id.clone(), kind: node.kind.kind().to_string(), fresh, reasons });
@@ -72,6 +77,9 @@ fn differences(old: &Fingerprint, new: &Fingerprint, plan: &Plan, i: usize, dirt
     }
     for port in old.inputs.keys().filter(|p| !new.inputs.contains_key(*p)) {
         r.push(format!("input `{port}` was disconnected"));
+    }
+    if r.is_empty() && old.ids != new.ids {
+        r.push("its id or the ids or order of its upstream nodes changed (the warnings it shows name them)".into());
     }
     r
 }

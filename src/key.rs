@@ -9,11 +9,16 @@
 //! | every parameter, defaults included, in canonical RON sorted by name | a changed default changes the result as surely as a changed graph |
 //! | for a `path` parameter, the blake3 of the file's bytes (of every file, by relative name, for a folder) instead of the path | moving or touching a file must not rerun anything; editing it must |
 //! | for each connected input port, sorted: the port's name, the upstream node's key and output port | a node reruns exactly when something upstream reran with a different result key |
+//! | only for a kind that reads upstream warnings (`Node::reads_upstream_warnings`, e.g. `save_report`): its own id, then the id and key of every upstream node in topological order | the warnings it is shown name their nodes, and so may its output; the messages follow from the upstream keys, the ids and their order do not |
 //!
-//! What does **not** enter: the node's id (renaming a node keeps its cache), the graph
-//! file's path, modification times, the output directory, the order of nodes in the file,
-//! and which other nodes exist. Keys are therefore shared across graphs and sweep variants:
-//! a node common to several variants runs once.
+//! What does **not** enter: the node's id (renaming a node keeps its cache; except for the
+//! kinds above), the graph file's path, modification times, the output directory, the order
+//! of nodes in the file, and which other nodes exist. Keys are therefore shared across
+//! graphs and sweep variants: a node common to several variants runs once.
+//!
+//! A key names a computation, not its encoding on disk: the format of cache entries (the
+//! values and warnings they hold) is versioned in the entry's header, not here. An entry in
+//! an older format is a miss and is recomputed under the same key (see [`crate::store`]).
 
 use std::fmt;
 use std::path::Path;
@@ -21,7 +26,7 @@ use std::path::Path;
 use crate::validate::Plan;
 
 /// A 32-byte blake3 digest identifying one node run.
-#[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 pub struct Key(pub [u8; 32]);
 
 impl Key {
@@ -45,6 +50,10 @@ pub struct Fingerprint {
     pub params: std::collections::BTreeMap<String, String>,
     /// Input port -> `upstream key hex.port`.
     pub inputs: std::collections::BTreeMap<String, String>,
+    /// For a kind that reads upstream warnings: its own id, then `id=key hex` of every
+    /// upstream node in topological order. Empty for every other kind.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ids: Vec<String>,
     pub key: String,
 }
 
@@ -72,11 +81,19 @@ pub fn plan_keys(plan: &Plan) -> (Vec<Key>, Vec<Fingerprint>) {
             .iter()
             .map(|(port, (up, up_port))| (port.clone(), format!("{}.{up_port}", keys[*up].hex())))
             .collect();
+        let ids = if node.kind.reads_upstream_warnings() {
+            std::iter::once(node.id.clone())
+                .chain(plan.upstream(i).into_iter().map(|u| format!("{}={}", plan.nodes[u].id, keys[u].hex())))
+                .collect()
+        } else {
+            Vec::new()
+        };
         let mut print = Fingerprint {
             kind: node.kind.kind().to_string(),
             version: node.kind.version(),
             params,
             inputs,
+            ids,
             key: String::new(),
         };
         keys[i] = key_of(&print);
@@ -103,6 +120,13 @@ fn key_of(print: &Fingerprint) -> Key {
     for (port, upstream) in &print.inputs {
         field(port.as_bytes());
         field(upstream.as_bytes());
+    }
+    if !print.ids.is_empty() {
+        field(b"ids");
+        field(&(print.ids.len() as u64).to_le_bytes());
+        for id in &print.ids {
+            field(id.as_bytes());
+        }
     }
     Key(*h.finalize().as_bytes())
 }

@@ -160,11 +160,15 @@ fn run(command: Command) -> Result<ExitCode> {
         Command::Run { graph, overrides, out, cache } => {
             let request = session.request(&graph, &overrides.sets, &overrides.swaps);
             let config = config(&cache, out);
-            let output = session.run(&request, &config).map_err(report)?;
+            let output = session.run(&request, &config).map_err(|e| {
+                // A failed run has no run.json: what the other nodes warned of is said here.
+                if let SessionError::Run(failed) = &e {
+                    print_warnings(&failed.report);
+                }
+                report(e)
+            })?;
             let r = &output.report;
-            for w in &r.warnings {
-                eprintln!("warning: {w}");
-            }
+            print_warnings(r);
             let ran = r.ids_with(Status::Ran).len();
             eprintln!(
                 "{} nodes: {ran} ran, {} cached, {:.3} s; outputs in {}",
@@ -213,6 +217,11 @@ fn run(command: Command) -> Result<ExitCode> {
             let request = session.request(&graph, &overrides.sets, &overrides.swaps);
             let rows = bssrdf::sweep::sweep(&session, &request, &axes, &config(&cache, None), &out, columns.as_deref())
                 .map_err(report)?;
+            for r in &rows {
+                for w in &r.warnings {
+                    eprintln!("warning: {w} (variant {})", r.variant);
+                }
+            }
             for r in rows.iter().filter(|r| r.fields.get("status").is_some_and(|s| s == "failed")) {
                 eprintln!(
                     "warning: variant {} failed: {}",
@@ -246,6 +255,17 @@ fn run(command: Command) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+    }
+}
+
+/// The warnings of a run on stderr, whatever the log level: each node's as
+/// `warning: [NODE] MESSAGE` (ran or cached alike), then the cache's own.
+fn print_warnings(r: &bssrdf::execute::RunReport) {
+    for w in &r.warnings {
+        eprintln!("warning: {w}");
+    }
+    for w in &r.cache_warnings {
+        eprintln!("warning: {w}");
     }
 }
 

@@ -2,7 +2,9 @@
 //! `--set`, validate, open the cache, execute, write the outputs and `run.json`.
 //!
 //! `run.json` is a contract read by scripts:
-//! `{"graph": "...", "seconds": 1.23, "nodes": [{"id", "kind", "status": "ran"|"cached", "seconds", "key"}]}`.
+//! `{"graph": "...", "seconds": 1.23, "nodes": [{"id", "kind", "status": "ran"|"cached", "seconds", "key"}],
+//! "warnings": [{"node", "message"}]}`, the warnings of every needed node (ran or cached) in
+//! the topological order of `nodes`, an empty list when there are none.
 
 use std::fmt;
 use std::path::{Component, Path, PathBuf};

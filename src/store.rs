@@ -1,10 +1,18 @@
-//! The on-disk, content-addressed cache of node outputs.
+//! The on-disk, content-addressed cache of node results.
 //!
 //! Layout under the cache folder:
-//! - `objects/ab/abcdef...`: one entry per key: an 8-byte magic, the payload length (u64
-//!   LE), the payload's blake3, then the payload (postcard-encoded output values).
+//! - `objects/ab/abcdef...`: one entry per key: an 8-byte magic naming the entry format,
+//!   the payload length (u64 LE), the payload's blake3, then the payload: the postcard
+//!   encoding of an [`Entry`], the node's output values **and its warnings** (its own, and
+//!   those of the nodes upstream of it by key), because warnings are part of a node's
+//!   result.
 //! - `fingerprints/<graph hash>/<node id>.json`: what each node's key was made of at its
 //!   last run, so `explain` can say why a node is dirty.
+//!
+//! The entry format is versioned in the header, not in the key (a key names a computation,
+//! see [`crate::key`]): the magic is `BSSRDFC2` for the current format; `BSSRDFC1` entries
+//! (values only, no warnings) are [`EntryState::Outdated`]: a miss, recomputed under the same
+//! key, the new entry replacing the old. Any other header is damage.
 //!
 //! Invariants: every write goes to a unique temporary file in the same folder and is
 //! renamed into place, so readers (and other processes) see either no entry or a whole one.
@@ -14,7 +22,7 @@
 
 use std::collections::BTreeMap;
 use std::fs;
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::SystemTime;
@@ -23,11 +31,47 @@ use bssrdf_api::Value;
 
 use crate::key::{Fingerprint, Key};
 
-const MAGIC: &[u8; 8] = b"BSSRDFC1";
+/// The magic of the current entry format.
+const MAGIC: &[u8; 8] = b"BSSRDFC2";
+/// The magics of older entry formats, which this version does not read.
+const OLD_MAGICS: [&[u8; 8]; 1] = [b"BSSRDFC1"];
 const HEADER: usize = 8 + 8 + 32;
 
 /// Output values of one node run, by port.
 pub type StoredOutputs = BTreeMap<String, Value>;
+
+/// Warnings of nodes, by node key: each node's messages in the order it reported them.
+/// Keys, not ids, because an entry is shared by every node, in any graph, with its key.
+pub type KeyedWarnings = BTreeMap<Key, Vec<String>>;
+
+/// One node's cached result.
+#[derive(Clone, Debug, Default, PartialEq, serde::Deserialize)]
+pub struct Entry {
+    pub outputs: StoredOutputs,
+    /// The node's own warnings.
+    pub warnings: Vec<String>,
+    /// The warnings of the nodes upstream of it that reported any, so that a cached result
+    /// also gives those of upstream entries that were not read (or were removed by gc).
+    pub upstream: KeyedWarnings,
+}
+
+/// [`Entry`] borrowed, for writing; the same fields in the same order.
+#[derive(serde::Serialize)]
+struct EntryRef<'a> {
+    outputs: &'a StoredOutputs,
+    warnings: &'a [String],
+    upstream: &'a KeyedWarnings,
+}
+
+/// Whether the store holds a usable entry for a key.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EntryState {
+    Absent,
+    /// An entry in an older format: a miss, replaced when the node is recomputed.
+    Outdated,
+    /// An entry in the current format (whose payload is verified only when read).
+    Present,
+}
 
 pub struct Store {
     root: PathBuf,
@@ -37,6 +81,8 @@ pub struct Store {
 #[derive(Debug)]
 pub enum Miss {
     Absent,
+    /// The entry is in an older format; it stays until the recomputed entry replaces it.
+    Outdated,
     /// The entry was damaged; it has been removed. The text says how.
     Corrupt(String),
 }
@@ -65,12 +111,26 @@ impl Store {
         self.root.join("objects").join(&hex[..2]).join(hex)
     }
 
+    /// Whether a current-format entry exists for `key` (reads its magic only).
     pub fn contains(&self, key: &Key) -> bool {
-        self.entry_path(key).is_file()
+        self.state(key) == EntryState::Present
+    }
+
+    /// What the store holds for `key`, from the entry's magic.
+    pub fn state(&self, key: &Key) -> EntryState {
+        let mut magic = [0u8; 8];
+        match fs::File::open(self.entry_path(key)).and_then(|mut f| f.read_exact(&mut magic)) {
+            Ok(()) if &magic == MAGIC => EntryState::Present,
+            Ok(()) if OLD_MAGICS.contains(&&magic) => EntryState::Outdated,
+            // A damaged header is found, reported and removed when the entry is read.
+            Ok(()) => EntryState::Present,
+            Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => EntryState::Present,
+            Err(_) => EntryState::Absent,
+        }
     }
 
     /// Read and verify an entry.
-    pub fn get(&self, key: &Key) -> Result<StoredOutputs, Miss> {
+    pub fn get(&self, key: &Key) -> Result<Entry, Miss> {
         let path = self.entry_path(key);
         let bytes = match fs::read(&path) {
             Ok(b) => b,
@@ -84,26 +144,35 @@ impl Store {
                 }
                 Ok(v)
             }
-            Err(why) => {
+            Err(Bad::Outdated) => Err(Miss::Outdated),
+            Err(Bad::Damaged(why)) => {
                 let _ = fs::remove_file(&path);
                 Err(Miss::Corrupt(format!("cache entry {} {why}", path.display())))
             }
         }
     }
 
-    /// Store an entry atomically. An existing entry for the key is left as it is.
-    pub fn put(&self, key: &Key, outputs: &StoredOutputs) -> std::io::Result<()> {
-        let path = self.entry_path(key);
-        if path.is_file() {
+    /// Store an entry atomically: a node's outputs, its own warnings and those of the nodes
+    /// upstream of it. An existing current-format entry for the key is left as it is; an
+    /// older one is replaced.
+    pub fn put(
+        &self,
+        key: &Key,
+        outputs: &StoredOutputs,
+        warnings: &[String],
+        upstream: &KeyedWarnings,
+    ) -> std::io::Result<()> {
+        if self.contains(key) {
             return Ok(());
         }
-        let payload = postcard::to_stdvec(outputs).map_err(std::io::Error::other)?;
+        let entry = EntryRef { outputs, warnings, upstream };
+        let payload = postcard::to_stdvec(&entry).map_err(std::io::Error::other)?;
         let mut bytes = Vec::with_capacity(HEADER + payload.len());
         bytes.extend_from_slice(MAGIC);
         bytes.extend_from_slice(&(payload.len() as u64).to_le_bytes());
         bytes.extend_from_slice(blake3::hash(&payload).as_bytes());
         bytes.extend_from_slice(&payload);
-        write_atomic(&path, &bytes)
+        write_atomic(&self.entry_path(key), &bytes)
     }
 
     fn fingerprint_path(&self, graph: &Path, node_id: &str) -> PathBuf {
@@ -165,19 +234,28 @@ impl Store {
     }
 }
 
-fn decode(bytes: &[u8]) -> Result<StoredOutputs, String> {
+/// Why bytes are not a current entry.
+enum Bad {
+    Outdated,
+    Damaged(String),
+}
+
+fn decode(bytes: &[u8]) -> Result<Entry, Bad> {
+    if bytes.len() >= 8 && OLD_MAGICS.iter().any(|m| &bytes[..8] == *m) {
+        return Err(Bad::Outdated);
+    }
     if bytes.len() < HEADER || &bytes[..8] != MAGIC {
-        return Err("has no valid header (truncated or not a cache entry)".into());
+        return Err(Bad::Damaged("has no valid header (truncated or not a cache entry)".into()));
     }
     let len = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
     let payload = &bytes[HEADER..];
     if payload.len() != len {
-        return Err(format!("is truncated: {} of {len} payload bytes", payload.len()));
+        return Err(Bad::Damaged(format!("is truncated: {} of {len} payload bytes", payload.len())));
     }
     if blake3::hash(payload).as_bytes() != &bytes[16..48] {
-        return Err("fails its checksum (damaged)".into());
+        return Err(Bad::Damaged("fails its checksum (damaged)".into()));
     }
-    postcard::from_bytes(payload).map_err(|e| format!("does not decode ({e})"))
+    postcard::from_bytes(payload).map_err(|e| Bad::Damaged(format!("does not decode ({e})")))
 }
 
 /// Write `bytes` to `path` through a unique temporary file in the same folder and a rename.

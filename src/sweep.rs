@@ -3,12 +3,14 @@
 //! and the seconds each node took, as `sweep.csv` and `sweep.md`.
 //!
 //! A node whose key is the same in several variants (everything upstream of the varied
-//! nodes) runs once: the first variant computes it, the others find it in the cache.
+//! nodes) runs once: the first variant computes it, the others find it in the cache. Its
+//! warnings come with it, so each variant lists the warnings of all its nodes (in its
+//! `run.json` and in [`SweepRow::warnings`]).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 
-use bssrdf_api::Value;
+use bssrdf_api::{Value, Warning};
 
 use crate::session::{write_outputs, Request, RunConfig, Session, SessionError};
 use crate::store::write_atomic;
@@ -65,6 +67,8 @@ pub struct SweepRow {
     pub values: Vec<String>,
     pub fields: BTreeMap<String, String>,
     pub ran: usize,
+    /// The variant's node warnings, ran or cached, in topological order (each once).
+    pub warnings: Vec<Warning>,
 }
 
 /// Run every variant into `out_dir/<variant>/` and write `out_dir/sweep.csv`.
@@ -110,6 +114,7 @@ pub fn sweep(
         let dir = out_dir.join(&variant);
         let mut fields = BTreeMap::new();
         let mut ran = 0;
+        let mut warnings = Vec::new();
         let result = session.plan(&request).and_then(|plan| {
             let options = crate::execute::RunOptions { store: store.as_ref(), progress: config.progress };
             let output = crate::execute::run(&plan, &options).map_err(SessionError::Run)?;
@@ -139,18 +144,24 @@ pub fn sweep(
                     fields.insert(format!("seconds.{}", n.id), format!("{:.4}", n.seconds));
                 }
                 ran = output.report.ids_with(crate::execute::Status::Ran).len();
+                warnings = output.report.warnings.clone();
                 tracing::info!("variant {variant}: {ran} nodes ran");
             }
             Err(e) => {
                 // One failing variant (a solver that does not converge) is a result, not the
                 // end of the sweep.
                 let message = e.to_string();
+                if let SessionError::Run(failed) = &e {
+                    warnings = failed.report.warnings.clone();
+                }
                 tracing::warn!("variant {variant} failed: {message}");
                 fields.insert("status".to_string(), "failed".to_string());
                 fields.insert("error".to_string(), message.lines().next().unwrap_or_default().to_string());
             }
         }
-        rows.push(SweepRow { variant, values, fields, ran });
+        let mut seen = BTreeSet::new();
+        warnings.retain(|w: &Warning| seen.insert((w.node.clone(), w.message.clone())));
+        rows.push(SweepRow { variant, values, fields, ran, warnings });
     }
     let columns: Vec<&String> = match columns {
         Some(wanted) => wanted.iter().collect(),

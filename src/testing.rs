@@ -59,7 +59,8 @@ impl<'a> EventLog<'a> {
 }
 
 /// Tiny node kinds over numbers: `number`, `add`, `times_ten`, `times_hundred`,
-/// `save_number`, `file_size`, `describe`.
+/// `save_number`, `file_size`, `describe`; and for warnings `doubtful` (passes a number on,
+/// warning of it) and `save_warnings` (writes the warnings upstream of it).
 pub mod fixtures {
     use bssrdf_api::{
         Files, Node, NodeError, OutputFile, Outputs, ParamSpec, PortSpec, Record, Registry, RunContext, Scalar, Value,
@@ -247,6 +248,69 @@ pub mod fixtures {
         }
     }
 
+    /// `y = x`, with the warning `message` (none when it is empty).
+    pub struct Doubtful;
+    impl Node for Doubtful {
+        fn kind(&self) -> &'static str {
+            "doubtful"
+        }
+        fn doc(&self) -> &'static str {
+            "Passes x on and warns of it."
+        }
+        fn version(&self) -> u32 {
+            1
+        }
+        fn inputs(&self) -> Vec<PortSpec> {
+            vec![PortSpec::input("x", ValueType::Scalar, "input")]
+        }
+        fn outputs(&self) -> Vec<PortSpec> {
+            vec![PortSpec::output("y", ValueType::Scalar, "x")]
+        }
+        fn params(&self) -> Vec<ParamSpec> {
+            vec![ParamSpec::string("message", "x is doubtful", "the warning; empty: none")]
+        }
+        fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
+            let x = scalar(ctx, "x")?;
+            match ctx.params.get("message") {
+                Some(ron::Value::String(m)) if !m.is_empty() => ctx.warn(format!("{m} (x = {x})")),
+                _ => {}
+            }
+            Ok(out("y", Scalar(x)))
+        }
+    }
+
+    /// Writes `warnings.json`: the warnings upstream of it, as `[node, message]` pairs.
+    pub struct SaveWarnings;
+    impl Node for SaveWarnings {
+        fn kind(&self) -> &'static str {
+            "save_warnings"
+        }
+        fn doc(&self) -> &'static str {
+            "Writes warnings.json, the warnings of the nodes upstream."
+        }
+        fn version(&self) -> u32 {
+            1
+        }
+        fn inputs(&self) -> Vec<PortSpec> {
+            vec![PortSpec::input("value", ValueType::Scalar, "anything")]
+        }
+        fn outputs(&self) -> Vec<PortSpec> {
+            vec![PortSpec::output("files", ValueType::Files, "warnings.json")]
+        }
+        fn params(&self) -> Vec<ParamSpec> {
+            vec![]
+        }
+        fn reads_upstream_warnings(&self) -> bool {
+            true
+        }
+        fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
+            let pairs: Vec<[&str; 2]> =
+                ctx.upstream_warnings().iter().map(|w| [w.node.as_str(), w.message.as_str()]).collect();
+            let bytes = serde_json::to_vec(&pairs).unwrap();
+            Ok(out("files", Files(vec![OutputFile { name: "warnings.json".into(), bytes }])))
+        }
+    }
+
     pub fn registry() -> Registry {
         let mut r = Registry::new();
         r.register(Number);
@@ -256,6 +320,8 @@ pub mod fixtures {
         r.register(Save);
         r.register(ReadFile);
         r.register(Describe);
+        r.register(Doubtful);
+        r.register(SaveWarnings);
         r
     }
 }

@@ -43,6 +43,19 @@ impl Plan {
     pub fn index_of(&self, id: &str) -> Option<usize> {
         self.nodes.iter().position(|n| n.id == id)
     }
+
+    /// The nodes upstream of node `i` (those its inputs come from, and theirs,
+    /// transitively), in the plan's topological order.
+    pub fn upstream(&self, i: usize) -> Vec<usize> {
+        let mut seen = vec![false; self.nodes.len()];
+        let mut stack: Vec<usize> = self.nodes[i].inputs.values().map(|(up, _)| *up).collect();
+        while let Some(u) = stack.pop() {
+            if !std::mem::replace(&mut seen[u], true) {
+                stack.extend(self.nodes[u].inputs.values().map(|(up, _)| *up));
+            }
+        }
+        self.order.iter().copied().filter(|&u| seen[u]).collect()
+    }
 }
 
 /// Validate `doc` against `registry`. `cwd` resolves paths given with `--set`.

@@ -1073,7 +1073,7 @@ pub(crate) mod testing {
         node.check_params(&params)?;
         let inputs: BTreeMap<String, Arc<Value>> =
             inputs.into_iter().map(|(k, v)| (k.to_string(), Arc::new(v))).collect();
-        node.run(&RunContext { node_id: "test", params: &params, inputs: &inputs })
+        node.run(&RunContext::new("test", &params, &inputs))
     }
 
     /// A sphere of radius `radius` (mm) at the origin, `n` x `n` pixels of `ps` mm.

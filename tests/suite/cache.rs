@@ -117,7 +117,11 @@ fn truncated_and_bit_flipped_entries_are_recomputed_with_a_warning() {
         let log = EventLog::of(&run.report);
         // The savers are read first; finding them damaged pulls in their inputs, and so on.
         assert!(!log.corrupt().is_empty(), "{damage}: damage must be detected");
-        assert!(run.report.warnings.iter().any(|w| w.contains("recomputing")), "{damage}: {:?}", run.report.warnings);
+        assert!(
+            run.report.cache_warnings.iter().any(|w| w.contains("recomputing")),
+            "{damage}: {:?}",
+            run.report.cache_warnings
+        );
         assert_eq!(value_of(&s, "out2", "big"), 50.0, "{damage}");
         assert_eq!(value_of(&s, "out2", "sum"), 5.0, "{damage}");
         // And the recomputed entries are whole again.

@@ -6,3 +6,4 @@ mod report;
 mod single;
 mod support;
 mod validation;
+mod warnings;

@@ -6,7 +6,8 @@
 //! - [`param`]: parameter declarations ([`ParamSpec`]) and the merged parameter map a node
 //!   decodes into its own typed struct.
 //! - [`node`]: the object-safe [`Node`] trait every kind implements, its port declarations,
-//!   the run context and the [`Registry`] the engine looks kinds up in.
+//!   the run context (with the [`Warning`]s a node reports) and the [`Registry`] the engine
+//!   looks kinds up in.
 //!
 //! This crate knows no particular node and no file format of graphs: the engine knows RON,
 //! the nodes know the images and the physics.
@@ -16,7 +17,7 @@ pub mod param;
 pub mod profile;
 pub mod value;
 
-pub use node::{Node, NodeError, Outputs, PortSpec, Registry, RunContext};
+pub use node::{Node, NodeError, Outputs, PortSpec, Registry, RunContext, Warning};
 pub use param::{ParamSpec, ParamType, Params};
 pub use profile::{Basis, BasisKind, ChannelProfile, DipoleParams, HermiteCurve, Profile};
 pub use value::*;

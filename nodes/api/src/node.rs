@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 use std::fmt;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use crate::param::{ParamSpec, Params};
 use crate::value::{FromValue, Value, ValueType};
@@ -61,14 +61,49 @@ impl fmt::Display for NodeError {
 
 impl std::error::Error for NodeError {}
 
-/// Everything a node sees when it runs: its parameters and its connected inputs.
+/// A doubtful result of one node, as the user sees it: `[node] message`.
+///
+/// A node reports one with [`RunContext::warn`]; the engine keeps it with the node's cached
+/// result, so a result read back from the cache carries its warnings as surely as its values.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Warning {
+    /// The id of the node that reported it.
+    pub node: String,
+    /// One or more self-contained sentences: what is doubtful, and what the user can do.
+    pub message: String,
+}
+
+impl fmt::Display for Warning {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "[{}] {}", self.node, self.message)
+    }
+}
+
+/// Everything a node sees when it runs: its parameters and its connected inputs, the
+/// warnings of the nodes upstream of it (for kinds that ask, see
+/// [`Node::reads_upstream_warnings`]), and a place to report its own.
+///
+/// Made with [`RunContext::new`], so that new fields do not break its callers.
 pub struct RunContext<'a> {
     pub node_id: &'a str,
     pub params: &'a Params,
     pub inputs: &'a BTreeMap<String, Arc<Value>>,
+    upstream_warnings: &'a [Warning],
+    /// A mutex, not a cell: a node may warn from the threads of its own parallel loops.
+    warnings: Mutex<Vec<String>>,
 }
 
-impl RunContext<'_> {
+impl<'a> RunContext<'a> {
+    /// A context with no upstream warnings and none reported yet.
+    pub fn new(node_id: &'a str, params: &'a Params, inputs: &'a BTreeMap<String, Arc<Value>>) -> Self {
+        RunContext { node_id, params, inputs, upstream_warnings: &[], warnings: Mutex::new(Vec::new()) }
+    }
+
+    /// The same context, showing `warnings` as those of the nodes upstream.
+    pub fn with_upstream_warnings(self, warnings: &'a [Warning]) -> Self {
+        RunContext { upstream_warnings: warnings, ..self }
+    }
+
     /// Decode the parameters into the node's typed struct.
     pub fn params<T: serde::de::DeserializeOwned>(&self) -> Result<T, NodeError> {
         self.params.decode().map_err(|e| NodeError::new(format!("parameters: {e}")))
@@ -88,6 +123,41 @@ impl RunContext<'_> {
                 .ok_or_else(|| NodeError::input(port, format!("expected {}, got {}", T::TYPE, v.value_type()))),
         }
     }
+
+    /// Report a result that is computed but doubtful: an input that loses information, a
+    /// value clamped or repaired, a fit that does not fit. `message` is shown to the user as
+    /// `warning: [node] message`, so it should say, in whole sentences, what is doubtful
+    /// (naming the parameter, port or file) and what the user can do about it.
+    ///
+    /// Warnings are part of the node's result: the engine stores them with its cache entry
+    /// and replays them whenever the result is reused, so they must follow from the
+    /// parameters and inputs alone, like the outputs. A message the node already reported
+    /// is not repeated. Errors stay errors: a result that cannot be trusted at all is a
+    /// [`NodeError`].
+    pub fn warn(&self, message: impl Into<String>) {
+        let message = message.into();
+        let mut warnings = self.warnings.lock().unwrap_or_else(|e| e.into_inner());
+        if !warnings.contains(&message) {
+            warnings.push(message);
+        }
+    }
+
+    /// The messages reported so far with [`RunContext::warn`], in order.
+    pub fn warnings(&self) -> Vec<String> {
+        self.warnings.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    /// The messages reported, consuming the context.
+    pub fn into_warnings(self) -> Vec<String> {
+        self.warnings.into_inner().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The warnings of every node upstream of this one (the nodes its inputs come from, and
+    /// theirs, transitively), in the graph's topological order; cached or not, each is
+    /// there. Empty unless the kind's [`Node::reads_upstream_warnings`] is true.
+    pub fn upstream_warnings(&self) -> &'a [Warning] {
+        self.upstream_warnings
+    }
 }
 
 /// The values a node produced, by output port name.
@@ -100,7 +170,7 @@ pub trait Node: Send + Sync + 'static {
     fn kind(&self) -> &'static str;
     /// One paragraph: what the node computes, and which assumptions it makes.
     fn doc(&self) -> &'static str;
-    /// Bumped whenever the outputs for the same inputs and parameters change.
+    /// Bumped whenever the outputs or the warnings for the same inputs and parameters change.
     fn version(&self) -> u32;
     fn inputs(&self) -> Vec<PortSpec>;
     fn outputs(&self) -> Vec<PortSpec>;
@@ -109,6 +179,12 @@ pub trait Node: Send + Sync + 'static {
     /// The default decodes nothing and accepts everything.
     fn check_params(&self, _params: &Params) -> Result<(), NodeError> {
         Ok(())
+    }
+    /// Whether the kind reads [`RunContext::upstream_warnings`]. The engine gives the list
+    /// only to kinds that say so, and folds the ids of their upstream nodes into their key:
+    /// the warnings follow from the upstream keys, but the node ids they carry do not.
+    fn reads_upstream_warnings(&self) -> bool {
+        false
     }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError>;
 }

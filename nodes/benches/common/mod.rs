@@ -19,5 +19,5 @@ pub fn run(node: &dyn Node, overrides: &[(&str, ron::Value)], inputs: &[(&str, &
     let params = params(node, overrides);
     let inputs: BTreeMap<String, Arc<Value>> =
         inputs.iter().map(|(k, v)| (k.to_string(), Arc::new((*v).clone()))).collect();
-    node.run(&RunContext { node_id: "bench", params: &params, inputs: &inputs }).expect("bench node runs")
+    node.run(&RunContext::new("bench", &params, &inputs)).expect("bench node runs")
 }

@@ -66,11 +66,22 @@ pub(crate) mod test_util {
         overrides: &[(&str, ron::Value)],
         inputs: Vec<(&str, Value)>,
     ) -> Result<Outputs, NodeError> {
+        run_warned(node, overrides, inputs).map(|(out, _)| out)
+    }
+
+    /// [`run`], and the warnings the node reported.
+    pub fn run_warned(
+        node: &dyn Node,
+        overrides: &[(&str, ron::Value)],
+        inputs: Vec<(&str, Value)>,
+    ) -> Result<(Outputs, Vec<String>), NodeError> {
         let params = params(node, overrides);
         node.check_params(&params)?;
         let inputs: BTreeMap<String, Arc<Value>> =
             inputs.into_iter().map(|(k, v)| (k.to_string(), Arc::new(v))).collect();
-        node.run(&RunContext { node_id: "test", params: &params, inputs: &inputs })
+        let ctx = RunContext::new("test", &params, &inputs);
+        let out = node.run(&ctx)?;
+        Ok((out, ctx.into_warnings()))
     }
 
     #[test]

@@ -108,7 +108,7 @@ mod tests {
             ("reference".to_string(), std::sync::Arc::new(Value::Profile(reference))),
         ]
         .into();
-        let ctx = RunContext { node_id: "e", params: &params, inputs: &inputs };
+        let ctx = RunContext::new("e", &params, &inputs);
         let out = ProfileError.run(&ctx).unwrap();
         let Value::Record(r) = &out["error"] else { panic!() };
         r.0["error"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect()

@@ -192,10 +192,21 @@ pub(crate) mod testutil {
         set: &[(&str, ron::Value)],
         inputs: Vec<(&str, Value)>,
     ) -> Result<Outputs, NodeError> {
+        run_warned(node, set, inputs).map(|(out, _)| out)
+    }
+
+    /// [`run`], and the warnings the node reported.
+    pub fn run_warned(
+        node: &dyn bssrdf_api::Node,
+        set: &[(&str, ron::Value)],
+        inputs: Vec<(&str, Value)>,
+    ) -> Result<(Outputs, Vec<String>), NodeError> {
         let params = params(node, set);
         node.check_params(&params)?;
         let inputs = inputs.into_iter().map(|(k, v)| (k.to_string(), std::sync::Arc::new(v))).collect();
-        node.run(&RunContext { node_id: "test", params: &params, inputs: &inputs })
+        let ctx = RunContext::new("test", &params, &inputs);
+        let out = node.run(&ctx)?;
+        Ok((out, ctx.into_warnings()))
     }
 
     /// A disc matte of a w x h grid.

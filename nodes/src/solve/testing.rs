@@ -30,7 +30,7 @@ pub(crate) fn run(
     let params = params_for(node, overrides);
     node.check_params(&params)?;
     let inputs: BTreeMap<String, Arc<Value>> = inputs.into_iter().map(|(k, v)| (k.to_string(), Arc::new(v))).collect();
-    let ctx = RunContext { node_id: "test", params: &params, inputs: &inputs };
+    let ctx = RunContext::new("test", &params, &inputs);
     let out = node.run(&ctx)?;
     for port in node.outputs() {
         assert!(out.contains_key(port.name), "{} did not produce output `{}`", node.kind(), port.name);
