@@ -110,11 +110,26 @@ pub fn exr_channel_names(path: &Path) -> Result<Vec<String>, NodeError> {
     Ok(header.channels.list.iter().map(|c| c.name.to_string()).collect())
 }
 
+/// The warning for a photo read from an 8-bit file, `None` for a linear one. `what` names
+/// where the file came from (`parameter `path`: the image`); nodes report it with
+/// `RunContext::warn` after [`read_rgb`].
+pub fn eight_bit_warning(path: &Path, what: &str) -> Option<String> {
+    let format = RgbFormat::from_path(path).ok().filter(|f| f.is_ldr())?;
+    let name = if format == RgbFormat::Png { "PNG" } else { "JPEG" };
+    Some(format!(
+        "{what} {} is an 8-bit {name} file, decoded from sRGB: its highlights are clipped and the \
+         faint tails the profile is estimated from are quantised, which biases the estimate. \
+         Prefer an .exr or .hdr capture of the same scene.",
+        path.display()
+    ))
+}
+
 /// Read a linear RGB image; the format follows the extension.
 ///
-/// EXR and HDR are taken as linear radiance. PNG and JPEG are decoded from sRGB to linear,
-/// with a warning: 8-bit input clips highlights and quantises the faint tails of the
-/// profile. Alpha is ignored. Non-finite pixels are an error.
+/// EXR and HDR are taken as linear radiance. PNG and JPEG are decoded from sRGB to linear;
+/// 8-bit input clips highlights and quantises the faint tails of the profile, which a node
+/// reading a photo reports with [`eight_bit_warning`]. Alpha is ignored. Non-finite pixels
+/// are an error.
 pub fn read_rgb(path: &Path) -> Result<Image, NodeError> {
     let format = RgbFormat::from_path(path)?;
     if format == RgbFormat::Exr {
@@ -137,10 +152,6 @@ pub fn read_rgb(path: &Path) -> Result<Image, NodeError> {
     let (width, height) = (rgb.width() as usize, rgb.height() as usize);
     let mut data: Vec<[f32; 3]> = rgb.pixels().map(|p| p.0).collect();
     if format.is_ldr() {
-        tracing::warn!(
-            file = %path.display(),
-            "8-bit input: highlights are clipped and faint tails quantised; prefer an .exr or .hdr capture"
-        );
         for p in &mut data {
             *p = p.map(srgb_to_linear);
         }

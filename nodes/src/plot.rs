@@ -117,17 +117,24 @@ fn drawable_runs(points: &[(f64, f64)], y: &Range<f64>, log: bool) -> Vec<Vec<(f
     runs
 }
 
-/// Draw `plot` and encode it as PNG.
-pub fn render_png(plot: &Plot, width: u32, height: u32) -> Result<Vec<u8>, NodeError> {
+/// Draw `plot` and encode it as PNG. With it, the warning a node should report when the
+/// plot cannot be drawn as asked (a log axis without a positive value is drawn linear).
+pub fn render_png(plot: &Plot, width: u32, height: u32) -> Result<(Vec<u8>, Option<String>), NodeError> {
     register_font()?;
     let xs: Vec<f64> = plot.series.iter().flat_map(|s| s.shape.xs()).filter(|x| x.is_finite()).collect();
     let x_hi = xs.iter().cloned().fold(0.0, f64::max);
     let x = 0.0..if x_hi > 0.0 { x_hi } else { 1.0 };
     let mut plot = plot.clone();
+    let mut warning = None;
     let y = match y_range(&plot) {
         Some(y) => y,
         None => {
-            tracing::warn!(title = %plot.title, "no positive value to draw on a log scale; plotting linearly");
+            warning = Some(format!(
+                "the plot `{}` is drawn on a linear axis, not the log axis asked for: none of its values is \
+                 positive, which no diffusion profile is. Check the profile it shows (and the solver's \
+                 diagnostics).",
+                plot.title
+            ));
             plot.log_y = false;
             y_range(&plot).unwrap_or(0.0..1.0)
         }
@@ -143,7 +150,7 @@ pub fn render_png(plot: &Plot, width: u32, height: u32) -> Result<Vec<u8>, NodeE
         drawn.map_err(|e| NodeError::new(format!("plot `{}`: {e}", plot.title)))?;
         root.present().map_err(|e| NodeError::new(format!("plot `{}`: {e}", plot.title)))?;
     }
-    crate::imageio::encode_png_rgb8(width as usize, height as usize, &buffer)
+    Ok((crate::imageio::encode_png_rgb8(width as usize, height as usize, &buffer)?, warning))
 }
 
 /// A tick value with at most three significant digits, in exponent form when tiny or huge
@@ -336,7 +343,9 @@ mod tests {
             let plot = profile_plot(&profile, &samples, log, "test");
             assert_eq!(plot.series.len(), 6);
             assert!(plot.x_label.contains("mm"));
-            let img = decode(&render_png(&plot, WIDTH, HEIGHT).unwrap());
+            let (png, warning) = render_png(&plot, WIDTH, HEIGHT).unwrap();
+            assert_eq!(warning, None);
+            let img = decode(&png);
             assert_eq!(img.dimensions(), (WIDTH, HEIGHT));
             let non_white = img.pixels().filter(|p| p.0 != [255, 255, 255]).count();
             assert!(non_white > 5000, "only {non_white} drawn pixels");
@@ -361,8 +370,10 @@ mod tests {
                 shape: Shape::Line(vec![(0.0, 0.0), (1.0, -1.0)]),
             }],
         };
-        let img = decode(&render_png(&plot, 300, 200).unwrap());
-        assert_eq!(img.dimensions(), (300, 200));
+        let (png, warning) = render_png(&plot, 300, 200).unwrap();
+        assert_eq!(decode(&png).dimensions(), (300, 200));
+        let warning = warning.expect("the fallback is a warning");
+        assert!(warning.contains("`zeros`") && warning.contains("linear axis"), "{warning}");
     }
 
     #[test]

@@ -113,6 +113,54 @@ fn a_node_error_names_the_node_and_the_file_and_fails() {
 }
 
 #[test]
+fn a_warning_prints_and_is_listed_in_run_json_and_report_html_again_when_cached() {
+    use bssrdf_nodes::imageio::{encode_mask_png, read_mask, MatteChannel};
+    let tmp = tempfile::tempdir().unwrap();
+    let example = repo().join("examples/marble-ellipsoid");
+    // The example's matte with three one-pixel specks in the corners, far from the object.
+    let mut matte = read_mask(&example.join("matte.png"), MatteChannel::Auto, 0.5).unwrap();
+    let (w, h) = (matte.width, matte.height);
+    for p in [0, w - 1, w * h - 1] {
+        assert!(!matte.data[p], "the corners are background");
+        matte.data[p] = true;
+    }
+    let damaged = tmp.path().join("specks.png");
+    std::fs::write(&damaged, encode_mask_png(&matte).unwrap()).unwrap();
+    let image = format!("image.path={}", example.join("image.exr").display());
+    let matte = format!("matte.path={}", damaged.display());
+    let cache = tmp.path().join("cache");
+    let message = "removed 3 stray parts of the input `matte` (3 pixels in all), each smaller than `min_part` = \
+                   0.01 of the largest part, as stray specks";
+    let mut lists = Vec::new();
+    let mut pages = Vec::new();
+    for out in ["o1", "o2"] {
+        let out = tmp.path().join(out);
+        let args = ["run", "graphs/single-image.ron", "--set", &image, "--set", &matte, "--out"];
+        let o =
+            bssrdf(&[&args[..], &[out.to_str().unwrap(), "--cache-dir", cache.to_str().unwrap()]].concat(), &repo());
+        let text = stderr(&o);
+        assert!(o.status.success(), "{text}");
+        assert!(text.contains(&format!("warning: [clean] {message}")), "{text}");
+        let run: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("run.json")).unwrap()).unwrap();
+        let warnings = run["warnings"].as_array().unwrap().clone();
+        let clean: Vec<_> = warnings.iter().filter(|w| w["node"] == "clean").collect();
+        assert_eq!(clean.len(), 1, "{run:#}");
+        assert!(clean[0]["message"].as_str().unwrap().starts_with(message), "{run:#}");
+        let page = String::from_utf8(std::fs::read(out.join("report.html")).unwrap()).unwrap();
+        let top = page.find("<h2>Warnings</h2>").expect("a warnings box");
+        assert!(top < page.find("<nav>").unwrap(), "the box tops the page");
+        assert!(page.contains(&format!("<span class=\"node\">[clean]</span> {message}")), "the box names the node");
+        lists.push(warnings);
+        pages.push(page);
+        if lists.len() == 2 {
+            assert!(run["nodes"].as_array().unwrap().iter().all(|n| n["status"] == "cached"), "{run:#}");
+        }
+    }
+    assert_eq!(lists[0], lists[1], "the cached run lists the same warnings");
+    assert_eq!(pages[0], pages[1]);
+}
+
+#[test]
 fn a_reader_that_stops_early_ends_the_listing_quietly() {
     // `bssrdf nodes | head -3`: the pipe is closed before the listing is written.
     let mut child = Command::new(env!("CARGO_BIN_EXE_bssrdf"))

@@ -76,7 +76,8 @@ impl Node for DipoleFit {
     }
 
     fn version(&self) -> u32 {
-        7
+        // 8: a system without projection and a coefficient on its search bound are warnings.
+        8
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -140,8 +141,11 @@ impl Node for DipoleFit {
                     check_raw_basis(sys, profile)?;
                     Some(sys)
                 } else {
-                    tracing::warn!(
-                        "dipole_fit: the linear system has no kernel projection; fitting the profile's curve instead"
+                    ctx.warn(
+                        "the input `system` carries no kernel projection, so the dipole is fitted to the \
+                         profile's curve (method \"curve\") instead of in the estimator's own discretisation, \
+                         and the coarse basis biases the estimate but not the model. Assemble the system with \
+                         `projection: true`, or leave `system` unconnected to fit the curve on purpose.",
                     );
                     None
                 }
@@ -165,6 +169,11 @@ impl Node for DipoleFit {
             })
             .collect::<Result<_, NodeError>>()?;
 
+        for (c, f) in fits.iter().enumerate() {
+            for warning in bound_warnings(c, f, profile.unit.as_str()) {
+                ctx.warn(warning);
+            }
+        }
         let method = if projection.is_some() { "projection" } else { "curve" };
         let per = |f: fn(&Fit) -> f64| serde_json::json!(fits.iter().map(f).collect::<Vec<_>>());
         // Coefficients are per unit of the profile's distances, and their keys say which: a
@@ -258,6 +267,52 @@ struct Fit {
     residual: f64,
     /// The factor the dipole was multiplied by (1 unless `free_scale`).
     amplitude: f64,
+    /// Per coefficient (reduced extinction, reduced albedo): the range the fit searches,
+    /// and which end of it the fit rests on, if any.
+    limits: [(f64, f64); 2],
+    ends: [Option<End>; 2],
+}
+
+/// An end of a coefficient's search range.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum End {
+    Lower,
+    Upper,
+}
+
+/// What the user is told about channel `c` of a fit whose coefficient rests on the end of
+/// its search range: the data do not determine it.
+fn bound_warnings(c: usize, f: &Fit, unit: &str) -> Vec<String> {
+    let values = [f.dipole.sigma_t_prime(), f.dipole.reduced_albedo()];
+    let what = [format!("reduced extinction (per {unit})"), "reduced albedo".to_string()];
+    let advice = [
+        format!(
+            "Check that the profile's distances are in {unit}, as it says, and that its support covers \
+             the decay"
+        ),
+        "Check the profile's tail (and, for a single image, the estimated shape, whose errors push the \
+         albedo to 1)"
+            .to_string(),
+    ];
+    // Extinctions span decades; albedos near the ends differ in the ninth digit.
+    let show = |p: usize, x: f64| if p == 0 { format!("{x:.4e}") } else { format!("{x:.9}") };
+    (0..2)
+        .filter_map(|p| {
+            let end = f.ends[p]?;
+            Some(format!(
+                "channel {}: the fitted {} is {}, at the {} end of the range the fit searches ({} to {}), \
+                 so the profile does not determine it and this channel's dipole coefficients (sigma_s', \
+                 sigma_a) are doubtful. {}.",
+                channel_name(c),
+                what[p],
+                show(p, values[p]),
+                if end == End::Upper { "upper" } else { "lower" },
+                show(p, f.limits[p].0),
+                show(p, f.limits[p].1),
+                advice[p]
+            ))
+        })
+        .collect()
 }
 
 /// The residual vector of a fit: `map * (scale .* Rd(nodes)) - target`, `map` dense row-major
@@ -580,7 +635,20 @@ fn fit(obj: &Objective, eta: f64) -> Result<Fit, String> {
     let (mut rd, mut model) = (Vec::new(), Vec::new());
     obj.model(&fitted, &mut rd, &mut model);
     let amplitude = obj.amplitude(&model);
-    Ok(Fit { dipole: fitted, residual: (cost / norm2).sqrt(), amplitude })
+    // A descent that leaves the box is clamped onto its side.
+    let end = |p: usize| {
+        let (lo, hi) = bounds[p];
+        if theta[p] <= lo + 1e-6 {
+            Some(End::Lower)
+        } else if theta[p] >= hi - 1e-6 {
+            Some(End::Upper)
+        } else {
+            None
+        }
+    };
+    let logistic = |x: f64| 1.0 / (1.0 + (-x).exp());
+    let limits = [(bounds[0].0.exp(), bounds[0].1.exp()), (logistic(bounds[1].0), logistic(bounds[1].1))];
+    Ok(Fit { dipole: fitted, residual: (cost / norm2).sqrt(), amplitude, limits, ends: [end(0), end(1)] })
 }
 
 #[derive(Default)]
@@ -1044,6 +1112,14 @@ mod tests {
             let theta =
                 [f.dipole.sigma_t_prime().ln(), (f.dipole.reduced_albedo() / (1.0 - f.dipole.reduced_albedo())).ln()];
             assert!(theta[1] > bounds(support)[1].1 - 1e-6, "the albedo should rest on its bound: {theta:?}");
+            assert_eq!(f.ends, [None, Some(End::Upper)], "{theta:?}");
+            let warnings = bound_warnings(2, &f, "mm");
+            assert_eq!(warnings.len(), 1, "{warnings:?}");
+            assert!(
+                warnings[0].starts_with("channel 2 (B): the fitted reduced albedo is 0.999999998, at the upper end")
+                    && warnings[0].contains("doubtful"),
+                "{warnings:?}"
+            );
             let mut work = Work::default();
             let best = work.cost(&obj, theta, 1.3);
             for step in [1e-3, 1e-2, 3e-2] {
@@ -1113,8 +1189,16 @@ mod tests {
     fn a_system_without_projection_falls_back_to_the_curve() {
         let truth = material("potato").unwrap().dipoles(1.3);
         let (system, profile) = synthetic(&truth, &[], false);
-        let (record, _) = fit_node(vec![("profile", Value::Profile(profile)), ("system", Value::System(system))]);
+        let inputs = vec![("profile", Value::Profile(profile.clone())), ("system", Value::System(system))];
+        let (out, warnings) = crate::fit::test_util::run_warned(&DipoleFit, &[], inputs).unwrap();
+        let Value::Record(Record(record)) = &out["dipole"] else { panic!() };
         assert_eq!(record["method"], "curve");
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(warnings[0].contains("input `system`") && warnings[0].contains("projection: true"), "{warnings:?}");
+        // Without a system, fitting the curve is what was asked for: no warning.
+        let (_, none) =
+            crate::fit::test_util::run_warned(&DipoleFit, &[], vec![("profile", Value::Profile(profile))]).unwrap();
+        assert!(none.is_empty(), "{none:?}");
     }
 
     #[test]

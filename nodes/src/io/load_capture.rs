@@ -109,7 +109,13 @@ pub(crate) fn parse_case(path: &Path, text: &str) -> Result<Case, NodeError> {
 }
 
 /// Read and check a capture folder.
+#[cfg(test)]
 pub(crate) fn read_capture(dir: &Path) -> Result<Capture, NodeError> {
+    read_capture_warned(dir).map(|(capture, _)| capture)
+}
+
+/// Read and check a capture folder; with the warnings about what was read.
+pub(crate) fn read_capture_warned(dir: &Path) -> Result<(Capture, Vec<String>), NodeError> {
     if !dir.is_dir() {
         return Err(NodeError::file(dir, "is not a capture folder (no such directory)"));
     }
@@ -132,6 +138,8 @@ pub(crate) fn read_capture(dir: &Path) -> Result<Capture, NodeError> {
         ))
     })?;
     let image = imageio::read_rgb(&image_path)?;
+    let warnings: Vec<String> =
+        imageio::eight_bit_warning(&image_path, "parameter `dir`: the capture's image").into_iter().collect();
     let size = (image.width, image.height);
     let reference = format!("the image {}", image_path.display());
 
@@ -152,7 +160,7 @@ pub(crate) fn read_capture(dir: &Path) -> Result<Capture, NodeError> {
 
     let surface = Surface::mirrored(DistanceUnit::Mm, case.mm_per_pixel, matte.clone(), depth, NormalMap(normals));
     let lights = LightSet { lights: vec![Light { direction: case.direction, intensity: case.irradiance }] };
-    Ok(Capture { image, matte, surface, lights, eta: case.eta })
+    Ok((Capture { image, matte, surface, lights, eta: case.eta }, warnings))
 }
 
 fn require(path: &Path, what: &str) -> Result<(), NodeError> {
@@ -200,10 +208,11 @@ impl Node for LoadCapture {
          eta). The surface is in mm with the back mirrored through z = 0 (the paper's \
          assumption); the single directional light is normalised. All files must have the \
          image's size, the matte must be neither empty nor everything, and every matte pixel \
-         needs a normal."
+         needs a normal. An 8-bit image.png is decoded from sRGB, with a warning."
     }
     fn version(&self) -> u32 {
-        1
+        // 2: an 8-bit image is a warning of the result.
+        2
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![]
@@ -225,7 +234,10 @@ impl Node for LoadCapture {
     }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
         let dir = ctx.params::<P>()?.check()?;
-        let c = read_capture(&dir)?;
+        let (c, warnings) = read_capture_warned(&dir)?;
+        for warning in warnings {
+            ctx.warn(warning);
+        }
         Ok(Outputs::from([
             ("image".to_string(), Value::from(c.image)),
             ("matte".to_string(), Value::from(c.matte)),
@@ -282,6 +294,22 @@ mod tests {
         assert_eq!(lights.lights, vec![Light { direction: [0.0, 0.0, 1.0], intensity: [1.0, 2.0, 3.0] }]);
         assert_eq!(out["eta"], Value::Scalar(Scalar(1.3)));
         assert_eq!(out["matte"], Value::from(disc(12, 10)));
+    }
+
+    #[test]
+    fn an_8_bit_image_png_is_a_warning_and_an_exr_is_not() {
+        let tmp = tempfile::tempdir().unwrap();
+        write_capture(tmp.path(), 12, 10);
+        let (_, none) =
+            crate::io::testutil::run_warned(&LoadCapture, &[("dir", s(tmp.path().to_str().unwrap()))], vec![]).unwrap();
+        assert!(none.is_empty(), "{none:?}");
+        std::fs::remove_file(tmp.path().join("image.exr")).unwrap();
+        std::fs::write(tmp.path().join("image.png"), imageio::encode_png_rgb8(12, 10, &[128; 360]).unwrap()).unwrap();
+        let (_, warnings) =
+            crate::io::testutil::run_warned(&LoadCapture, &[("dir", s(tmp.path().to_str().unwrap()))], vec![]).unwrap();
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(warnings[0].starts_with("parameter `dir`: the capture's image ") && warnings[0].contains("image.png"));
+        assert!(warnings[0].contains("8-bit PNG"), "{warnings:?}");
     }
 
     #[test]

@@ -32,7 +32,8 @@ impl Node for LoadImage {
          paper uses RGBE for that reason). Alpha is ignored; NaN or infinite pixels are an error."
     }
     fn version(&self) -> u32 {
-        1
+        // 2: 8-bit input is a warning of the result.
+        2
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![]
@@ -49,6 +50,9 @@ impl Node for LoadImage {
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
         let path = ctx.params::<P>()?.path()?;
         let image = imageio::read_rgb(&path)?;
+        if let Some(warning) = imageio::eight_bit_warning(&path, "parameter `path`: the image") {
+            ctx.warn(warning);
+        }
         Ok(Outputs::from([("image".to_string(), Value::from(image))]))
     }
 }
@@ -56,7 +60,7 @@ impl Node for LoadImage {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::io::testutil::{groundtruth, run, s};
+    use crate::io::testutil::{groundtruth, run, run_warned, s};
     use bssrdf_api::{Grid, ImageValue};
 
     fn image(out: &Outputs) -> &bssrdf_api::Image {
@@ -74,6 +78,23 @@ mod tests {
         std::fs::write(&path, imageio::encode_rgb_exr(&img).unwrap()).unwrap();
         let out = run(&LoadImage, &[("path", s(path.to_str().unwrap()))], vec![]).unwrap();
         assert_eq!(image(&out), &img);
+    }
+
+    #[test]
+    fn an_8_bit_png_is_decoded_from_srgb_with_a_warning_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let png = dir.path().join("photo.png");
+        std::fs::write(&png, imageio::encode_png_rgb8(2, 1, &[255, 128, 0, 50, 50, 50]).unwrap()).unwrap();
+        let (out, warnings) = run_warned(&LoadImage, &[("path", s(png.to_str().unwrap()))], vec![]).unwrap();
+        assert_eq!(image(&out).data[0][0], 1.0);
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        let w = &warnings[0];
+        assert!(w.starts_with("parameter `path`: the image ") && w.contains("photo.png"), "{w}");
+        assert!(w.contains("8-bit PNG") && w.contains(".exr or .hdr"), "{w}");
+        let exr = dir.path().join("photo.exr");
+        std::fs::write(&exr, imageio::encode_rgb_exr(&image(&out).clone()).unwrap()).unwrap();
+        let (_, none) = run_warned(&LoadImage, &[("path", s(exr.to_str().unwrap()))], vec![]).unwrap();
+        assert!(none.is_empty(), "{none:?}");
     }
 
     #[test]

@@ -28,6 +28,7 @@ impl P {
 const DEFAULT_ETA: f64 = 1.3;
 
 /// case.json: `info`'s fields, then the fields load_capture reads, which win over `info`.
+/// What the user should know about the choices made is added to `warnings`.
 fn case_json(
     width: usize,
     height: usize,
@@ -35,6 +36,7 @@ fn case_json(
     lights: &LightSet,
     eta: Option<f64>,
     info: Option<&Record>,
+    warnings: &mut Vec<String>,
 ) -> Result<Json, NodeError> {
     let mut case: Map<String, Json> = match info.map(|r| &r.0) {
         None => Map::new(),
@@ -50,9 +52,11 @@ fn case_json(
         (Some(e), _) => e,
         (None, Some(e)) => e,
         (None, None) => {
-            tracing::warn!(
-                "save_capture: no `eta` input and no eta in `info`; writing the paper's standard {DEFAULT_ETA}"
-            );
+            warnings.push(format!(
+                "case.json gets eta = {DEFAULT_ETA}, the paper's standard: neither the input `eta` nor an \
+                 `eta` field of the input `info` gives the material's index of refraction. Connect `eta` \
+                 if the material's is known."
+            ));
             DEFAULT_ETA
         }
     };
@@ -81,7 +85,11 @@ fn case_json(
     for (key, value) in fields {
         if let Some(old) = case.insert(key.to_string(), value.clone()) {
             if old != value {
-                tracing::warn!("save_capture: `info` field `{key}` = {old} replaced by {value} from the inputs");
+                warnings.push(format!(
+                    "case.json field `{key}` is {value}, from the inputs, not {old} as the input `info` \
+                     says; load_capture reads the inputs' value. Remove `{key}` from `info`, or fix the \
+                     input it disagrees with."
+                ));
             }
         }
     }
@@ -102,7 +110,8 @@ impl Node for SaveCapture {
          one light; without `eta` (or an eta in `info`) the paper's 1.3 is written."
     }
     fn version(&self) -> u32 {
-        1
+        // 2: what it replaces or assumes is a warning of the result.
+        2
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![
@@ -157,12 +166,19 @@ impl Node for SaveCapture {
                 .iter()
                 .zip(&surface.front_normals.data)
                 .all(|(b, f)| *b == [f[0], f[1], -f[2]]);
+        let mut warnings = Vec::new();
         if !mirrored {
-            tracing::warn!(
-                "save_capture: the back surface is not the mirrored front; the capture layout keeps only the front"
+            warnings.push(
+                "the input `surface` has a back that is not its front mirrored through z = 0, but the \
+                 capture layout keeps only the front: load_capture will read the mirrored front back, \
+                 not this surface. Save the back depth separately if it matters."
+                    .to_string(),
             );
         }
-        let case = case_json(image.width, image.height, surface, lights, eta, info)?;
+        let case = case_json(image.width, image.height, surface, lights, eta, info, &mut warnings)?;
+        for warning in warnings {
+            ctx.warn(warning);
+        }
         let case_bytes = super::json_bytes("case.json", &case)?;
         let file = |f: &str, bytes| OutputFile { name: format!("{name}/{f}"), bytes };
         let files = vec![
@@ -180,7 +196,7 @@ impl Node for SaveCapture {
 mod tests {
     use super::*;
     use crate::io::load_capture::read_capture;
-    use crate::io::testutil::{disc, groundtruth, run, s};
+    use crate::io::testutil::{disc, groundtruth, run, run_warned, s};
     use bssrdf_api::{Grid, Light, NormalMap};
 
     fn write(files: &Files, root: &std::path::Path) {
@@ -303,10 +319,42 @@ mod tests {
         with_info.push(("info", Value::from(Record(json!([1, 2])))));
         let err = save(with_info, "c").unwrap_err().message;
         assert!(err.contains("input `info`"), "{err}");
-        // No eta anywhere: the paper's standard value is written.
-        let files = save(inputs(&mm, (6, 6), &one), "c").unwrap();
+        // No eta anywhere: the paper's standard value is written, with a warning.
+        let (out, warnings) = run_warned(&SaveCapture, &[("name", s("c"))], inputs(&mm, (6, 6), &one)).unwrap();
+        let Value::Files(files) = &out["files"] else { panic!() };
         let case: Json = serde_json::from_slice(&files.0[4].bytes).unwrap();
         assert_eq!(case["eta"], 1.3);
         assert_eq!(case["light_irradiance"], 1.0);
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(warnings[0].contains("eta = 1.3") && warnings[0].contains("input `eta`"), "{warnings:?}");
+    }
+
+    #[test]
+    fn a_replaced_info_field_and_a_back_that_is_not_mirrored_are_warnings() {
+        let mask = disc(6, 6);
+        let mut surface = Surface::mirrored(
+            DistanceUnit::Mm,
+            0.1,
+            mask.clone(),
+            Grid::filled(6, 6, 1.0),
+            NormalMap(Grid::filled(6, 6, [0.0, 0.0, 1.0])),
+        );
+        let one = LightSet { lights: vec![Light { direction: [0.0, 0.0, 1.0], intensity: [1.0; 3] }] };
+        let inputs = |surface: &Surface, info: Json| {
+            vec![
+                ("image", Value::from(Grid::filled(6, 6, [0.0f32; 3]))),
+                ("surface", Value::from(surface.clone())),
+                ("lights", Value::from(one.clone())),
+                ("eta", Value::from(Scalar(1.4))),
+                ("info", Value::from(Record(info))),
+            ]
+        };
+        let (_, none) = run_warned(&SaveCapture, &[], inputs(&surface, json!({"eta": 1.4, "material": "x"}))).unwrap();
+        assert!(none.is_empty(), "{none:?}");
+        surface.back_depth = Grid::filled(6, 6, 0.0);
+        let (_, warnings) = run_warned(&SaveCapture, &[], inputs(&surface, json!({"eta": 1.5}))).unwrap();
+        assert_eq!(warnings.len(), 2, "{warnings:?}");
+        assert!(warnings[0].contains("input `surface`") && warnings[0].contains("mirrored"), "{warnings:?}");
+        assert!(warnings[1].contains("field `eta` is 1.4") && warnings[1].contains("not 1.5"), "{warnings:?}");
     }
 }

@@ -149,7 +149,8 @@ impl Node for SaveProfile {
          bases) and the sampled curve, optionally on a log y axis that leaves out values <= 0."
     }
     fn version(&self) -> u32 {
-        2
+        // 3: a log plot drawn linear is a warning of the result.
+        3
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![PortSpec::input("profile", ValueType::Profile, "the profile to save")]
@@ -178,7 +179,10 @@ impl Node for SaveProfile {
         let text = serde_json::to_string_pretty(&profile_json(profile, &samples))
             .map_err(|e| NodeError::new(format!("cannot encode {name}.json: {e}")))?;
         let chart = plot::profile_plot(profile, &samples, p.log_scale, &name);
-        let png = plot::render_png(&chart, plot::WIDTH, plot::HEIGHT)?;
+        let (png, warning) = plot::render_png(&chart, plot::WIDTH, plot::HEIGHT)?;
+        if let Some(warning) = warning {
+            ctx.warn(format!("{name}.png: {warning} Or set `log_scale: false`."));
+        }
         Ok(Outputs::from([(
             "files".to_string(),
             Value::from(Files(vec![

@@ -9,13 +9,17 @@
 //! it, so its labels stay sharp at any zoom and need no font of ours. The layout is one
 //! centred column of at most 1000 px whose image rows wrap, so a 1024-px window never
 //! scrolls sideways (`nodes/tests/report_in_browser.rs` checks this in Chromium).
+//!
+//! The warnings of the run's nodes upstream of the report (each stored with its node's
+//! result, so cached nodes warn as loudly as fresh ones) and the report's own top the page
+//! in one box, each naming its node; without warnings there is no box.
 
 use std::fmt::Write as _;
 
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{
     DistanceUnit, Files, Grid, Image, ImageValue, Irradiance, LightSet, Mask, MaskValue, Node, NodeError, OutputFile,
-    ParamSpec, Params, PortSpec, Profile, Record, RunContext, Surface, Value, ValueType,
+    ParamSpec, Params, PortSpec, Profile, Record, RunContext, Surface, Value, ValueType, Warning,
 };
 use rayon::prelude::*;
 use serde::Deserialize;
@@ -683,14 +687,17 @@ const TABLE_ROWS: usize = 9;
 /// Samples per channel of the plotted curve (as save_profile's default).
 const PLOT_SAMPLES: usize = 256;
 
-fn profile_section(profile: &Profile) -> Result<String, NodeError> {
+/// The profile section, and the warnings of drawing its plots.
+fn profile_section(profile: &Profile) -> Result<(String, Vec<String>), NodeError> {
     let unit = profile.unit.as_str();
     let n = profile.channels.len();
     let samples: Vec<_> = (0..n).map(|c| sample_channel(profile, c, PLOT_SAMPLES)).collect();
     let mut out = String::from("<div class=\"grid\">\n");
+    let mut warnings = Vec::new();
     for (log, name) in [(false, "linear"), (true, "log")] {
         let chart = plot::profile_plot(profile, &samples, log, &format!("Rd(r), {name} axis"));
-        let png = plot::render_png(&chart, plot::WIDTH, plot::HEIGHT)?;
+        let (png, warning) = plot::render_png(&chart, plot::WIDTH, plot::HEIGHT)?;
+        warnings.extend(warning.map(|w| format!("report section Profile: {w}")));
         out.push_str(&figure(
             &png_uri(&png),
             &format!("profile plot, {name} axis"),
@@ -766,7 +773,7 @@ fn profile_section(profile: &Profile) -> Result<String, NodeError> {
         out.push_str("</tr>\n");
     }
     let _ = writeln!(out, "</table>\n<p>Rd in 1/{unit}²; distances in {unit}.</p>");
-    Ok(out)
+    Ok((out, warnings))
 }
 
 /// Longest list of numbers shown in full; longer ones are cut with a count.
@@ -884,7 +891,8 @@ const RENDER_LIGHTS: [(&str, [f64; 3]); 3] = [
 const SPHERE_FILL: f64 = 0.9;
 
 /// This node's own code version; its key also carries the sphere renders' (see `version`).
-const REPORT_VERSION: u32 = 3;
+/// 4: the warnings box.
+const REPORT_VERSION: u32 = 4;
 
 /// A sphere of `diameter` mm filling SPHERE_FILL of an `n` x `n` grid.
 fn sphere_surface(n: usize, diameter: f64) -> Surface {
@@ -1016,6 +1024,11 @@ th{background:#f4f3ef;font-weight:600;overflow-wrap:normal}
 @media (max-width:760px){th{overflow-wrap:anywhere}main{padding:8px}}
 td.n,table.numbers td{font-variant-numeric:tabular-nums}
 .swatch{display:inline-block;width:.9em;height:.9em;border:1px solid #000;margin-right:.35em;vertical-align:-.1em}
+.warnings{border:2px solid #c97a00;background:#fff5df;border-radius:4px;padding:4px 14px 6px;margin:.7em 0}
+.warnings h2{border:none;margin:.3em 0;color:#7a4300}
+.warnings ul{margin:.3em 0;padding-left:1.2em}
+.warnings li{margin:.3em 0;overflow-wrap:anywhere}
+.warnings .node{font-family:ui-monospace,'DejaVu Sans Mono',monospace;font-weight:600}
 details{margin:.4em 0}
 summary{cursor:pointer;color:#2a5db0}
 pre{white-space:pre-wrap;overflow-wrap:anywhere;background:#f6f6f3;padding:8px;font-size:.8em;margin:.3em 0}
@@ -1036,7 +1049,30 @@ const SECTIONS: [(&str, &str); 8] = [
 /// Builds one section's HTML.
 type SectionBuilder<'a> = dyn Fn() -> Result<String, NodeError> + Sync + 'a;
 
-fn report(inp: &Inputs, spec: &Spec) -> Result<String, NodeError> {
+/// The box at the top of the page: every warning, each naming its node; nothing when there
+/// are none.
+fn warnings_box(warnings: &[Warning]) -> String {
+    if warnings.is_empty() {
+        return String::new();
+    }
+    let mut out = String::from("<section id=\"warnings\" class=\"warnings\">\n<h2>Warnings</h2>\n");
+    let n = warnings.len();
+    let _ = writeln!(
+        out,
+        "<p>{n} warning{} from the nodes behind this report: each says which result is doubtful and what \
+         to do.</p>\n<ul>",
+        if n == 1 { "" } else { "s" },
+    );
+    for w in warnings {
+        let _ = writeln!(out, "<li><span class=\"node\">[{}]</span> {}</li>", esc(&w.node), esc(&w.message));
+    }
+    out.push_str("</ul>\n</section>\n");
+    out
+}
+
+/// The page, and this node's own warnings. `upstream` are the warnings of the nodes the
+/// report's inputs come from; they and the report's own (as `node_id`) top the page.
+fn report(inp: &Inputs, spec: &Spec, upstream: &[Warning], node_id: &str) -> Result<(String, Vec<String>), NodeError> {
     let size = inp.check()?;
     // One shrink factor for every picture at the input's resolution, so they line up.
     let k = size.map_or(1, |(w, h)| w.max(h).div_ceil(MAX_DISPLAY_SIDE));
@@ -1048,6 +1084,13 @@ fn report(inp: &Inputs, spec: &Spec) -> Result<String, NodeError> {
         ))
     };
     let diagnostics = || Ok(record_html(inp.diagnostics, "diagnostics"));
+    // Sections run in parallel; only the profile's reports warnings, so their order is fixed.
+    let own = std::sync::Mutex::new(Vec::new());
+    let profile = || {
+        let (html, warnings) = profile_section(inp.profile)?;
+        own.lock().unwrap_or_else(|e| e.into_inner()).extend(warnings);
+        Ok(html)
+    };
     // The sections are independent (pictures to encode, plots to draw, spheres to render),
     // so they are built in parallel.
     let builders: [(&SectionBuilder, &str); 8] = [
@@ -1058,7 +1101,7 @@ fn report(inp: &Inputs, spec: &Spec) -> Result<String, NodeError> {
         (&|| geometry_section(inp, k), "The front surface the solver used."),
         (&|| light_section(inp, k), "Distant lights, as directions towards each light."),
         (&|| irradiance_section(inp, k), "Irradiance maps E and E_b of Eq. 2."),
-        (&|| profile_section(inp.profile), "The estimated diffusion profile Rd(r)."),
+        (&profile, "The estimated diffusion profile Rd(r)."),
         (&diagnostics, "The solver's diagnostics."),
         (&fit, "The dipole fitted to the profile and the parameters exported for renderers."),
         (&|| render_section(inp.profile, spec), "The profile rendered on spheres of known size."),
@@ -1085,17 +1128,25 @@ fn report(inp: &Inputs, spec: &Spec) -> Result<String, NodeError> {
     .into_iter()
     .filter_map(|(n, on)| on.then_some(n))
     .collect();
-    Ok(format!(
+    let own = own.into_inner().unwrap_or_else(|e| e.into_inner());
+    let shown: Vec<Warning> = upstream
+        .iter()
+        .cloned()
+        .chain(own.iter().map(|m| Warning { node: node_id.to_string(), message: m.clone() }))
+        .collect();
+    let page = format!(
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n\
          <meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n<title>{title}</title>\n\
-         <style>\n{CSS}</style>\n</head>\n<body>\n<main>\n<h1>{title}</h1>\n\
+         <style>\n{CSS}</style>\n</head>\n<body>\n<main>\n<h1>{title}</h1>\n{warnings}\
          <p class=\"intro\">Profile in {unit}, {channels} channels; connected: profile{more}.</p>\n\
          <nav>{nav}</nav>\n{body}</main>\n</body>\n</html>\n",
         title = esc(&spec.title),
+        warnings = warnings_box(&shown),
         unit = inp.profile.unit.as_str(),
         channels = inp.profile.channels.len(),
         more = connected.iter().map(|c| format!(", {c}")).collect::<String>(),
-    ))
+    );
+    Ok((page, own))
 }
 
 impl Node for SaveReport {
@@ -1123,6 +1174,9 @@ impl Node for SaveReport {
     fn version(&self) -> u32 {
         // The sphere renders are `sphere_radiosity`'s output: a new version of it is a new report.
         REPORT_VERSION * 1000 + sphere_radiosity::VERSION
+    }
+    fn reads_upstream_warnings(&self) -> bool {
+        true
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -1166,7 +1220,10 @@ impl Node for SaveReport {
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
         let spec = ctx.params::<P>()?.check()?;
         let inputs = Inputs::from_ctx(ctx)?;
-        let html = report(&inputs, &spec)?;
+        let (html, warnings) = report(&inputs, &spec, ctx.upstream_warnings(), ctx.node_id)?;
+        for warning in warnings {
+            ctx.warn(warning);
+        }
         Ok(Outputs::from([(
             "files".to_string(),
             Value::from(Files(vec![OutputFile { name: spec.file.clone(), bytes: html.into_bytes() }])),
@@ -1354,6 +1411,29 @@ mod tests {
         assert!(page.contains(">L1 el 50°<") && page.contains(">L3 el 90°<"), "light labels");
         assert!(page.contains("stroke-dasharray"));
         assert!(page.contains("<h3>10 mm sphere</h3>") && page.contains("<h3>40 mm sphere</h3>"));
+    }
+
+    #[test]
+    fn upstream_warnings_top_the_page_in_one_box_naming_their_nodes() {
+        let params = crate::pairs::testing::params(&SaveReport, &fast());
+        let inputs = [("profile".to_string(), std::sync::Arc::new(Value::Profile(profile())))].into();
+        let upstream = [
+            Warning { node: "clean".into(), message: "removed 1 stray part of the input `matte`".into() },
+            Warning { node: "image".into(), message: "an 8-bit <PNG> & more".into() },
+        ];
+        let ctx = RunContext::new("report", &params, &inputs).with_upstream_warnings(&upstream);
+        let out = SaveReport.run(&ctx).unwrap();
+        assert!(ctx.warnings().is_empty(), "the report itself has nothing to warn of");
+        let Value::Files(files) = &out["files"] else { panic!() };
+        let page = String::from_utf8(files.0[0].bytes.clone()).unwrap();
+        assert_self_contained(&page);
+        let top = page.find("<section id=\"warnings\" class=\"warnings\">\n<h2>Warnings</h2>").expect("a box");
+        assert!(top < page.find("<nav>").unwrap(), "the box is above everything but the title");
+        assert!(page.contains("<li><span class=\"node\">[clean]</span> removed 1 stray part of the input `matte`</li>"));
+        assert!(page.contains("<li><span class=\"node\">[image]</span> an 8-bit &lt;PNG&gt; &amp; more</li>"));
+        // Without warnings there is no box.
+        let quiet = html(&fast(), vec![("profile", Value::Profile(profile()))]);
+        assert!(!quiet.contains("class=\"warnings\""), "no box without warnings");
     }
 
     #[test]

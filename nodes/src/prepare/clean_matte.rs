@@ -13,7 +13,8 @@
 //!   (the dual connectivity, so a diagonal gap in the object's outline is not a hole). A
 //!   hole with fewer pixels than `max_hole` times the object's area is filled.
 //!
-//! Every change is logged as a warning with its counts; 0 turns a step off.
+//! Every change is reported as a warning of the node with its counts (it is part of the
+//! result, shown again when the result comes from the cache); 0 turns a step off.
 
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{Mask, MaskValue, Node, NodeError, ParamSpec, Params, PortSpec, RunContext, Value, ValueType};
@@ -120,6 +121,38 @@ pub fn clean(mask: &Mask, min_part: f64, max_hole: f64) -> (Mask, Changes) {
     (out, changes)
 }
 
+/// `n` and `word`, with an `s` unless `n` is 1.
+fn counted(n: usize, word: &str) -> String {
+    format!("{n} {word}{}", if n == 1 { "" } else { "s" })
+}
+
+/// What the user is told about the changes: the matte file differs from the matte used.
+fn warnings(changes: &Changes, p: &P) -> Vec<String> {
+    let mut out = Vec::new();
+    if changes.parts_removed > 0 {
+        out.push(format!(
+            "removed {} of the input `matte` ({} in all), each smaller than `min_part` = {} of the \
+             largest part, as stray specks (a speck would stretch the object width, the unit of every \
+             distance). If a removed part belongs to the object, lower `min_part` (0 keeps every part); \
+             otherwise erase the specks from the matte file.",
+            counted(changes.parts_removed, "stray part"),
+            counted(changes.pixels_removed, "pixel"),
+            p.min_part
+        ));
+    }
+    if changes.holes_filled > 0 {
+        out.push(format!(
+            "filled {} of the input `matte` ({} in all), each smaller than `max_hole` = {} of the \
+             object's area, as pinholes (a pinhole would dent the estimated depth and light). If a \
+             filled hole is real, lower `max_hole` (0 keeps every hole); otherwise fill it in the matte file.",
+            counted(changes.holes_filled, "enclosed hole"),
+            counted(changes.pixels_filled, "pixel"),
+            p.max_hole
+        ));
+    }
+    out
+}
+
 impl Node for CleanMatte {
     fn kind(&self) -> &'static str {
         "clean_matte"
@@ -129,13 +162,14 @@ impl Node for CleanMatte {
         "Make a matte describe one solid object: 8-connected parts smaller than `min_part` times the \
          largest part are removed (stray specks, which would stretch the object width), and enclosed \
          4-connected background holes smaller than `max_hole` times the object's area are filled \
-         (pinholes, which the depth and light estimates would take for contours). Each change is logged \
+         (pinholes, which the depth and light estimates would take for contours). Each change is reported \
          as a warning. A part or hole at or above its threshold is kept: a second object piece, or a \
          real hole, stays as drawn. 0 turns a step off."
     }
 
     fn version(&self) -> u32 {
-        1
+        // 2: the changes are warnings of the result.
+        2
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -171,21 +205,8 @@ impl Node for CleanMatte {
         let MaskValue(mask) = ctx.input::<MaskValue>("matte")?;
         crate::shape::check_matte(mask)?;
         let (cleaned, changes) = clean(mask, p.min_part, p.max_hole);
-        if changes.parts_removed > 0 {
-            tracing::warn!(
-                "matte: removed {} stray part(s) of {} pixel(s) in all, below {} of the largest part",
-                changes.parts_removed,
-                changes.pixels_removed,
-                p.min_part
-            );
-        }
-        if changes.holes_filled > 0 {
-            tracing::warn!(
-                "matte: filled {} enclosed hole(s) of {} pixel(s) in all, below {} of the object's area",
-                changes.holes_filled,
-                changes.pixels_filled,
-                p.max_hole
-            );
+        for message in warnings(&changes, &p) {
+            ctx.warn(message);
         }
         Ok(Outputs::from([("matte".to_string(), Value::Mask(MaskValue(cleaned)))]))
     }
@@ -297,6 +318,30 @@ mod tests {
         let (cleaned, changes) = clean(&m, 0.0, 0.0);
         assert_eq!(cleaned, m);
         assert_eq!(changes, Changes::default());
+    }
+
+    #[test]
+    fn every_change_is_a_warning_and_a_clean_matte_has_none() {
+        use crate::io::testutil::run_warned;
+        let mut m = disc(50, 50, 12.0);
+        set(&mut m, &[(0, 0), (49, 49)], true);
+        set(&mut m, &[(25, 24)], false);
+        let (out, warnings) = run_warned(&CleanMatte, &[], vec![("matte", Value::Mask(MaskValue(m)))]).unwrap();
+        assert_eq!(out["matte"], Value::Mask(MaskValue(disc(50, 50, 12.0))));
+        assert_eq!(warnings.len(), 2, "{warnings:?}");
+        assert!(
+            warnings[0].starts_with("removed 2 stray parts of the input `matte` (2 pixels in all)"),
+            "{warnings:?}"
+        );
+        assert!(warnings[0].contains("`min_part` = 0.01"), "{warnings:?}");
+        assert!(
+            warnings[1].starts_with("filled 1 enclosed hole of the input `matte` (1 pixel in all)"),
+            "{warnings:?}"
+        );
+        assert!(warnings[1].contains("`max_hole` = 0.02"), "{warnings:?}");
+        let (_, none) =
+            run_warned(&CleanMatte, &[], vec![("matte", Value::Mask(MaskValue(disc(50, 50, 12.0))))]).unwrap();
+        assert!(none.is_empty(), "{none:?}");
     }
 
     #[test]
