@@ -3,6 +3,7 @@ mod cli;
 mod controlled;
 mod relight;
 mod report;
+mod scenes;
 mod single;
 mod support;
 mod validation;

@@ -299,6 +299,24 @@ fn numbers(v: &[f64], separator: &str) -> String {
     v.iter().map(|&x| number(x)).collect::<Vec<_>>().join(separator)
 }
 
+/// The line that states the object width a single-image estimate was sized for.
+fn size_note(width_mm: Option<f64>) -> Option<String> {
+    width_mm.map(|w| {
+        format!(
+            "Sized for an object {} mm wide: estimated from one photo in object widths, with this width assumed.",
+            number(w)
+        )
+    })
+}
+
+/// `text` with `note` as a first comment line after `prefix`.
+fn with_note(note: &Option<String>, prefix: &str, text: String) -> String {
+    match note {
+        Some(n) => format!("{prefix}{n}\n{text}"),
+        None => text,
+    }
+}
+
 fn pbrt(s: &Settings, m: &Material) -> String {
     format!(
         "# pbrt-v4 subsurface material \"{name}\", exported by bssrdf (export_material).\n\
@@ -449,17 +467,25 @@ impl Node for ExportMaterial {
          renderers' scale factors (pbrt and Mitsuba `scale` = scene_unit_mm, Blender Subsurface Scale = \
          1/scene_unit_mm) convert 1/mm to the scene's unit. The optional `eta` input overrides the dipoles' \
          index of refraction, which must otherwise agree across channels; eta must lie in [1, 3], where the \
-         diffuse Fresnel fit holds."
+         diffuse Fresnel fit holds. With `object_width_mm` connected (a single-image estimate), every file \
+         begins with a comment stating the object width it was sized for (the CSV's first line is a `#` \
+         comment then)."
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
         vec![
             PortSpec::input("profile", ValueType::Profile, "a profile in mm with a dipole in each RGB channel"),
             PortSpec::optional("eta", ValueType::Scalar, "relative index of refraction; overrides the dipoles' eta"),
+            PortSpec::optional(
+                "object_width_mm",
+                ValueType::Scalar,
+                "for a single-image estimate, the object width in mm it was sized for (profile_to_mm's \
+                 `mm_per_unit`): every file and the record state it",
+            ),
         ]
     }
 
@@ -517,13 +543,25 @@ impl Node for ExportMaterial {
         let exported = exported_profile(profile, &dipoles);
         let csv_max = settings.csv_max_mm.unwrap_or_else(|| automatic_csv_max(&exported));
 
+        let width_mm = match ctx.optional_input::<Scalar>("object_width_mm")? {
+            Some(w) if w.0.is_finite() && w.0 > 0.0 => Some(w.0),
+            Some(w) => return Err(NodeError::input("object_width_mm", format!("must be > 0 mm, got {}", w.0))),
+            None => None,
+        };
+        let note = size_note(width_mm);
         let names = file_names(&settings);
+        let xml = mitsuba_xml(&settings, &material);
+        let xml = match &note {
+            // Inside the document: nothing may precede the XML declaration.
+            Some(n) => xml.replacen("-->\n<scene", &format!("\n     {n} -->\n<scene"), 1),
+            None => xml,
+        };
         let texts = [
-            pbrt(&settings, &material),
-            mitsuba_xml(&settings, &material),
-            mitsuba_py(&settings, &material),
-            blender_py(&settings, &material),
-            csv(&exported, csv_max, settings.csv_samples),
+            with_note(&note, "# ", pbrt(&settings, &material)),
+            xml,
+            with_note(&note, "# ", mitsuba_py(&settings, &material)),
+            with_note(&note, "# ", blender_py(&settings, &material)),
+            with_note(&note, "# ", csv(&exported, csv_max, settings.csv_samples)),
         ];
         let record = json!({
             "material": settings.material,
@@ -539,6 +577,7 @@ impl Node for ExportMaterial {
             "csv_max_mm": csv_max,
             "csv_samples": settings.csv_samples,
             "csv_rd_source": exported.channels.iter().map(rd_source).collect::<Vec<_>>(),
+            "object_width_mm": width_mm,
             "files": names,
         });
         let files =

@@ -134,6 +134,39 @@ fn decode(params: &Params) -> Result<Settings, NodeError> {
     })
 }
 
+/// A far tail that carries light without falling off.
+pub(crate) struct FlatTail {
+    /// Share of the integral of 2 pi r Rd beyond half the support.
+    pub far_fraction: f64,
+    /// Rd(0.9 R) / Rd(0.5 R).
+    pub ratio: f64,
+}
+
+/// The channel's tail when it is flat and carries light: Rd(0.9 R) above half of
+/// Rd(0.5 R) while more than a tenth of the integral of 2 pi r Rd lies beyond 0.5 R, R the
+/// profile's support.
+pub(crate) fn flat_tail(ch: &bssrdf_api::ChannelProfile) -> Option<FlatTail> {
+    let support = ch.support();
+    if !(support.is_finite() && support > 0.0) {
+        return None;
+    }
+    const STEPS: usize = 1000;
+    let (mut near, mut far) = (0.0, 0.0);
+    for i in 0..STEPS {
+        let r = (i as f64 + 0.5) / STEPS as f64 * support;
+        let ring = r * ch.eval(r).max(0.0);
+        if r > 0.5 * support {
+            far += ring;
+        } else {
+            near += ring;
+        }
+    }
+    let at_half = ch.eval(0.5 * support);
+    let ratio = if at_half > 0.0 { ch.eval(0.9 * support) / at_half } else { 0.0 };
+    let far_fraction = if near + far > 0.0 { far / (near + far) } else { 0.0 };
+    (ratio > 0.5 && far_fraction > 0.1).then_some(FlatTail { far_fraction, ratio })
+}
+
 impl Node for AnnealHermite {
     fn kind(&self) -> &'static str {
         "anneal_hermite"
@@ -161,7 +194,7 @@ impl Node for AnnealHermite {
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -243,8 +276,19 @@ impl Node for AnnealHermite {
         if curves.is_empty() {
             return Err(NodeError::input("profile", "has no channels"));
         }
-        for (ch, curve) in out.channels.iter_mut().zip(curves) {
+        for (c, (ch, curve)) in out.channels.iter_mut().zip(curves).enumerate() {
             ch.smooth = Some(curve);
+            if let Some(tail) = flat_tail(ch) {
+                ctx.warn(format!(
+                    "channel {} keeps {:.0} % of its light (the integral of 2 pi r Rd) beyond half the basis radius \
+                     and is nearly flat there (Rd at 0.9 R is {:.0} % of Rd at 0.5 R): a diffusion profile falls \
+                     off, so light the model does not explain (ambient light, or errors of shape or light) has \
+                     likely gone into the far bins",
+                    channel_name(c),
+                    100.0 * tail.far_fraction,
+                    100.0 * tail.ratio
+                ));
+            }
         }
         Ok(Outputs::from([("profile".to_string(), Value::Profile(out))]))
     }

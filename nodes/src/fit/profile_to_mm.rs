@@ -9,8 +9,15 @@ use super::scale_profile::{check_finite, positive_number};
 
 pub struct ProfileToMm;
 
-fn decode(params: &Params) -> Result<f64, NodeError> {
-    positive_number(params, "mm_per_unit")
+/// The width a single-image profile is sized for when none is given: a hand-held object.
+const ASSUMED_WIDTH_MM: f64 = 50.0;
+
+/// `Some(mm per unit)`, or `None` for 0: not known.
+fn decode(params: &Params) -> Result<Option<f64>, NodeError> {
+    match params.values.get("mm_per_unit").cloned().map(|v| v.into_rust::<f64>()) {
+        Some(Ok(x)) if x == 0.0 => Ok(None),
+        _ => positive_number(params, "mm_per_unit").map(Some),
+    }
 }
 
 impl Node for ProfileToMm {
@@ -24,11 +31,13 @@ impl Node for ProfileToMm {
          R'(r) = R(r/s) / s^2, in every representation it carries (raw bins, smoothed curve, dipole). \
          For a single-image estimate (distances in object widths) give the object's width in mm; for a \
          profile already in mm the default 1 leaves it unchanged and any other value rescales it as if \
-         the material were that much more translucent."
+         the material were that much more translucent. With mm_per_unit 0 (not known) a profile in object \
+         widths is sized for an object 50 mm wide and a warning says so: no photograph gives the object's size. \
+         The `mm_per_unit` output is the factor used, for exports that state the size they assume."
     }
 
     fn version(&self) -> u32 {
-        1
+        2
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -36,11 +45,23 @@ impl Node for ProfileToMm {
     }
 
     fn outputs(&self) -> Vec<PortSpec> {
-        vec![PortSpec::output("profile", ValueType::Profile, "the profile with distances in mm")]
+        vec![
+            PortSpec::output("profile", ValueType::Profile, "the profile with distances in mm"),
+            PortSpec::output(
+                "mm_per_unit",
+                ValueType::Scalar,
+                "the millimetres per input unit used: for a single-image profile, the object width it assumes",
+            ),
+        ]
     }
 
     fn params(&self) -> Vec<ParamSpec> {
-        vec![ParamSpec::float("mm_per_unit", 1.0, "millimetres per distance unit of the input profile, > 0")]
+        vec![ParamSpec::float(
+            "mm_per_unit",
+            1.0,
+            "millimetres per distance unit of the input profile, > 0: the object's width in mm for a single-image \
+             profile; 0 = not known (an object 50 mm wide is assumed, with a warning)",
+        )]
     }
 
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
@@ -48,12 +69,26 @@ impl Node for ProfileToMm {
     }
 
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-        let s = decode(ctx.params)?;
+        let given = decode(ctx.params)?;
         let profile: &Profile = ctx.input("profile")?;
         check_finite(profile, "profile")?;
+        let s = match given {
+            Some(s) => s,
+            None if profile.unit == DistanceUnit::ObjectWidth => {
+                ctx.warn(format!(
+                    "the object's width is not known: the profile and every export are sized for an object \
+                     {ASSUMED_WIDTH_MM} mm wide; set mm_per_unit to the object's real width in mm"
+                ));
+                ASSUMED_WIDTH_MM
+            }
+            None => 1.0,
+        };
         let mut out = profile.scaled(s);
         out.unit = DistanceUnit::Mm;
-        Ok(Outputs::from([("profile".to_string(), Value::Profile(out))]))
+        Ok(Outputs::from([
+            ("profile".to_string(), Value::Profile(out)),
+            ("mm_per_unit".to_string(), Value::Scalar(bssrdf_api::Scalar(s))),
+        ]))
     }
 }
 
@@ -104,7 +139,7 @@ mod tests {
 
     #[test]
     fn bad_sizes_and_profiles_are_clear_errors() {
-        let e = ProfileToMm.check_params(&crate::fit::test_util::params(&ProfileToMm, &[("mm_per_unit", float(0.0))]));
+        let e = ProfileToMm.check_params(&crate::fit::test_util::params(&ProfileToMm, &[("mm_per_unit", float(-1.0))]));
         assert!(e.unwrap_err().message.contains("mm_per_unit"));
         let mut bad = potato(DistanceUnit::ObjectWidth);
         bad.channels[1].dipole.as_mut().unwrap().sigma_a = f64::NAN;

@@ -164,6 +164,8 @@ pub struct Detection {
     pub interior_samples: usize,
     /// Source pixels per working pixel.
     pub factor: f64,
+    /// Doubtful results, for the user.
+    pub warnings: Vec<String>,
 }
 
 /// Outward normal of the matte at pixel (r, c): minus the gradient of the matte blurred by
@@ -793,8 +795,9 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
     }
     // The contour proposes up to `chosen + 1` lights; the interior's shading keeps one more
     // only while it explains the object's shading better by `min_gain`, with every light
-    // at least `min_intensity` of the strongest: a silhouette of uneven thickness can make
-    // one light look like two on the contour alone.
+    // at least `min_intensity` of the strongest and at least twice `min_separation` from
+    // the others: a silhouette of uneven thickness can make one light look like two on the
+    // contour alone.
     let uniform = vec![1.0; interior.len()];
     let mut best: Option<(InteriorFit, f64)> = None;
     for contour_fit in &fits[..=chosen] {
@@ -804,9 +807,13 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
         let (x, plain) = shading_fit(&interior, &uniform, &dirs, candidate.wrap, |smp| smp.lum);
         let strongest = x[1..].iter().cloned().fold(0.0, f64::max);
         let strong_enough = x[1..].iter().all(|a| *a >= s.min_intensity * strongest && *a > 0.0);
+        // Two lobes close together are one light whose shading the model fits imperfectly
+        // (a translucent object's softened terminator), not two lights.
+        let apart = (0..dirs.len())
+            .all(|a| (0..a).all(|b| dot(dirs[a], dirs[b]).clamp(-1.0, 1.0).acos() >= 2.0 * s.min_separation));
         match &best {
             None => best = Some((candidate, plain)),
-            Some((_, previous)) if strong_enough && plain <= (1.0 - s.min_gain) * previous => {
+            Some((_, previous)) if strong_enough && apart && plain <= (1.0 - s.min_gain) * previous => {
                 best = Some((candidate, plain))
             }
             Some(_) => break,
@@ -855,7 +862,28 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
             l.intensity = l.intensity.map(|v| v / strongest);
         }
     }
+    let mut warnings = Vec::new();
+    for (k, l) in lights.iter().enumerate() {
+        let zenith = l.direction[2].clamp(-1.0, 1.0).acos();
+        if zenith >= s.max_zenith - 2f64.to_radians() {
+            warnings.push(format!(
+                "light {} lies {:.1} degrees from the view axis, on the bound `max_zenith` = {:.0} degrees of the \
+                 search: the shading puts it at least that low, and it may be lower or behind the object; check the \
+                 matte and the light, or raise max_zenith",
+                k + 1,
+                zenith.to_degrees(),
+                s.max_zenith.to_degrees()
+            ));
+        }
+    }
+    if wrap >= MAX_WRAP - 1e-3 {
+        warnings.push(format!(
+            "the shading is softer than the model's widest wrap ({MAX_WRAP}) explains: strong ambient light or a very \
+             translucent object, so the light's zenith is uncertain"
+        ));
+    }
     Ok(Detection {
+        warnings,
         lights: LightSet { lights },
         contour_residuals,
         contour_samples: pixels.len(),
@@ -946,6 +974,9 @@ impl Node for DetectLights {
         let image = &ctx.input::<ImageValue>("image")?.0;
         let matte = &ctx.input::<MaskValue>("matte")?.0;
         let detection = detect(image, matte, &settings)?;
+        for w in &detection.warnings {
+            ctx.warn(w.clone());
+        }
         tracing::info!(
             node = ctx.node_id,
             lights = detection.lights.lights.len(),

@@ -35,8 +35,8 @@
 
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{
-    luminance, DistanceUnit, Grid, Image, ImageValue, Mask, MaskValue, Node, NodeError, ParamSpec, Params, PortSpec,
-    NormalMap, RunContext, ScalarMap, Surface, Value, ValueType,
+    luminance, DistanceUnit, Grid, Image, ImageValue, Mask, MaskValue, Node, NodeError, NormalMap, ParamSpec, Params,
+    PortSpec, RunContext, ScalarMap, Surface, Value, ValueType,
 };
 use serde::Deserialize;
 
