@@ -15,7 +15,7 @@ const ASSUMED_WIDTH_MM: f64 = 50.0;
 /// `Some(mm per unit)`, or `None` for 0: not known.
 fn decode(params: &Params) -> Result<Option<f64>, NodeError> {
     match params.values.get("mm_per_unit").cloned().map(|v| v.into_rust::<f64>()) {
-        Some(Ok(x)) if x == 0.0 => Ok(None),
+        Some(Ok(0.0)) => Ok(None),
         _ => positive_number(params, "mm_per_unit").map(Some),
     }
 }

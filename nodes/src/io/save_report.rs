@@ -892,7 +892,7 @@ const SPHERE_FILL: f64 = 0.9;
 
 /// This node's own code version; its key also carries the sphere renders' (see `version`).
 /// 4: the warnings box.
-const REPORT_VERSION: u32 = 4;
+const REPORT_VERSION: u32 = 5;
 
 /// A sphere of `diameter` mm filling SPHERE_FILL of an `n` x `n` grid.
 fn sphere_surface(n: usize, diameter: f64) -> Surface {
@@ -1077,8 +1077,18 @@ fn report(inp: &Inputs, spec: &Spec, upstream: &[Warning], node_id: &str) -> Res
     // One shrink factor for every picture at the input's resolution, so they line up.
     let k = size.map_or(1, |(w, h)| w.max(h).div_ceil(MAX_DISPLAY_SIDE));
     let fit = || {
+        // A single-image estimate is in object widths: say which width the exports assume.
+        let width =
+            inp.exports.and_then(|e| e.get("object_width_mm")).and_then(|w| w.as_f64()).map_or(String::new(), |w| {
+                format!(
+                    "<p>The exports are sized for an object <b>{} mm</b> wide: a single photo does not give the \
+                     object's size, so this width was assumed (set it with the size node's <code>mm_per_unit</code>).\
+                     </p>\n",
+                    esc(&format!("{w}"))
+                )
+            });
         Ok(format!(
-            "<h3>Dipole fit</h3>\n{}<h3>Exports</h3>\n{}",
+            "<h3>Dipole fit</h3>\n{}<h3>Exports</h3>\n{width}{}",
             record_html(inp.dipole, "dipole"),
             record_html(inp.exports, "exports")
         ))

@@ -3,7 +3,8 @@
 //! (`image` optional, `matte` required, `surface` out), so one can be swapped for another.
 //!
 //! - [`depth_layers`]: the paper's estimator, base and detail layers of the luminance by a
-//!   bilateral filter, the base inflated against the contour.
+//!   bilateral filter, the base a smooth inflation of the silhouette ([`inflation`], which
+//!   `detect_lights` shares for its normals).
 //! - [`silhouette_depth`]: a dome from the distance to the contour alone, a baseline that
 //!   ignores shading.
 //! - [`depth_from_file`]: a known depth map, for controlled comparisons.
