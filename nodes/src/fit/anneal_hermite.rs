@@ -1076,6 +1076,28 @@ fn anneal(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_flat_far_tail_is_found_and_a_falling_one_is_not() {
+        let curve = |values: Vec<f64>| bssrdf_api::ChannelProfile {
+            smooth: Some(HermiteCurve {
+                knots: (0..values.len()).map(|k| k as f64 / (values.len() - 1) as f64).collect(),
+                slopes: vec![0.0; values.len()],
+                values,
+            }),
+            ..Default::default()
+        };
+        // A drop to a plateau of a tenth, from 0.3 on: most of 2 pi r Rd lies far out.
+        let flat = curve(vec![1.0, 0.5, 0.2, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]);
+        let tail = flat_tail(&flat).expect("a flat tail");
+        assert!(tail.far_fraction > 0.3 && tail.ratio > 0.9, "{} {}", tail.far_fraction, tail.ratio);
+        // An exponential fall carries almost nothing beyond half the support.
+        let falling = curve((0..11).map(|k| (-(k as f64)).exp()).collect());
+        assert!(flat_tail(&falling).is_none());
+        // Flat but carrying little light: not reported.
+        let faint = curve(vec![1.0, 0.2, 0.01, 0.001, 0.001, 0.001, 0.001, 0.001, 0.001, 0.001, 0.001]);
+        assert!(flat_tail(&faint).is_none());
+    }
     use crate::fit::test_util::{int, run};
     use bssrdf_api::{BasisKind, ChannelProfile, DistanceUnit};
 

@@ -76,8 +76,9 @@ impl Node for DipoleFit {
     }
 
     fn version(&self) -> u32 {
-        // 8: a system without projection and a coefficient on its search bound are warnings.
-        8
+        // 8: a system without projection and a coefficient on its search bound are warnings;
+        // 9: a poor fit is one too.
+        9
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -172,6 +173,16 @@ impl Node for DipoleFit {
         for (c, f) in fits.iter().enumerate() {
             for warning in bound_warnings(c, f, profile.unit.as_str()) {
                 ctx.warn(warning);
+            }
+            if f.residual > POOR_FIT {
+                ctx.warn(format!(
+                    "channel {}: the best dipole misses the estimated profile by {:.0} % (relative RMS of the \
+                     fit, above the {:.0} % this node trusts), so the dipole coefficients describe it poorly; \
+                     the profile itself (profile.json) is the better description of the material",
+                    channel_name(c),
+                    100.0 * f.residual,
+                    100.0 * POOR_FIT
+                ));
             }
         }
         let method = if projection.is_some() { "projection" } else { "curve" };
@@ -279,6 +290,9 @@ enum End {
     Lower,
     Upper,
 }
+
+/// A fit whose relative residual exceeds this is reported as poor.
+const POOR_FIT: f64 = 0.1;
 
 /// What the user is told about channel `c` of a fit whose coefficient rests on the end of
 /// its search range: the data do not determine it.
@@ -1193,12 +1207,16 @@ mod tests {
         let (out, warnings) = crate::fit::test_util::run_warned(&DipoleFit, &[], inputs).unwrap();
         let Value::Record(Record(record)) = &out["dipole"] else { panic!() };
         assert_eq!(record["method"], "curve");
-        assert_eq!(warnings.len(), 1, "{warnings:?}");
-        assert!(warnings[0].contains("input `system`") && warnings[0].contains("projection: true"), "{warnings:?}");
-        // Without a system, fitting the curve is what was asked for: no warning.
+        // The raw bins' steps fit a smooth dipole poorly, and the fit says so too.
+        let (system_warnings, others): (Vec<&String>, Vec<&String>) =
+            warnings.iter().partition(|w| w.contains("input `system`"));
+        assert_eq!(system_warnings.len(), 1, "{warnings:?}");
+        assert!(system_warnings[0].contains("projection: true"), "{warnings:?}");
+        assert!(others.iter().all(|w| w.contains("misses the estimated profile")), "{warnings:?}");
+        // Without a system, fitting the curve is what was asked for: no warning about it.
         let (_, none) =
             crate::fit::test_util::run_warned(&DipoleFit, &[], vec![("profile", Value::Profile(profile))]).unwrap();
-        assert!(none.is_empty(), "{none:?}");
+        assert!(none.iter().all(|w| !w.contains("input `system`")), "{none:?}");
     }
 
     #[test]
