@@ -30,21 +30,24 @@ const LIGHTS: &[(&str, [f64; 3])] = &[
 /// From very translucent to strongly absorbing.
 const MATERIALS: &[&str] = &["marble", "potato", "skin1", "ketchup"];
 
-fn scene_graph(dir: &Path) -> PathBuf {
-    let graph = dir.join("scene.ron");
+/// A scene graph in `dir` lit by `lights`, RON node entries whose light set is `lights.lights`.
+fn scene_graph(dir: &Path, name: &str, lights: &str) -> PathBuf {
+    let graph = dir.join(format!("{name}.ron"));
     std::fs::write(
         &graph,
-        r#"(
+        format!(
+            r#"(
     nodes: [
         (id: "shape", kind: "analytic_surface", params: (width: 200, height: 200, mm_per_pixel: 0.14)),
-        (id: "light", kind: "known_light"),
+        {lights}
         (id: "material", kind: "dipole_profile", params: (eta: 1.3)),
         (id: "render", kind: "render",
-         inputs: (profile: "material.profile", surface: "shape.surface", lights: "light.lights", eta: "material.eta")),
+         inputs: (profile: "material.profile", surface: "shape.surface", lights: "lights.lights", eta: "material.eta")),
         (id: "detect", kind: "detect_lights", inputs: (image: "render.image", matte: "shape.matte")),
     ],
     outputs: ["detect.lights"],
-)"#,
+)"#
+        ),
     )
     .unwrap();
     graph
@@ -81,7 +84,7 @@ fn shape_sets(params: &str) -> Vec<String> {
 fn one_light_is_found_on_every_shape_light_and_material() {
     let session = session();
     let tmp = tempfile::tempdir().unwrap();
-    let graph = scene_graph(tmp.path());
+    let graph = scene_graph(tmp.path(), "one", r#"(id: "lights", kind: "known_light"),"#);
     let config = RunConfig {
         cache_dir: Some(tmp.path().join("cache")),
         out_dir: Some(tmp.path().join("out")),
@@ -93,7 +96,7 @@ fn one_light_is_found_on_every_shape_light_and_material() {
         for (light, direction) in LIGHTS {
             for material in MATERIALS {
                 let mut sets = shape_sets(params);
-                sets.push(format!("light.direction=({}, {}, {})", direction[0], direction[1], direction[2]));
+                sets.push(format!("lights.direction=({}, {}, {})", direction[0], direction[1], direction[2]));
                 sets.push(format!("material.material={material}"));
                 let run = session
                     .run(&session.request(&graph, &sets, &[]), &config)
@@ -144,24 +147,13 @@ fn one_light_is_found_on_every_shape_light_and_material() {
 fn two_lights_are_found_as_two_on_several_shapes() {
     let session = session();
     let tmp = tempfile::tempdir().unwrap();
-    let graph = tmp.path().join("two.ron");
-    std::fs::write(
-        &graph,
-        r#"(
-    nodes: [
-        (id: "shape", kind: "analytic_surface", params: (width: 200, height: 200, mm_per_pixel: 0.14)),
-        (id: "key", kind: "known_light", params: (direction: (-0.6, 0.35, 0.72))),
+    let graph = scene_graph(
+        tmp.path(),
+        "two",
+        r#"(id: "key", kind: "known_light", params: (direction: (-0.6, 0.35, 0.72))),
         (id: "fill", kind: "known_light", params: (direction: (0.75, -0.1, 0.65), intensity: 0.6)),
-        (id: "lights", kind: "merge_lights", inputs: (a: "key.lights", b: "fill.lights")),
-        (id: "material", kind: "dipole_profile", params: (eta: 1.3)),
-        (id: "render", kind: "render",
-         inputs: (profile: "material.profile", surface: "shape.surface", lights: "lights.lights", eta: "material.eta")),
-        (id: "detect", kind: "detect_lights", inputs: (image: "render.image", matte: "shape.matte")),
-    ],
-    outputs: ["detect.lights"],
-)"#,
-    )
-    .unwrap();
+        (id: "lights", kind: "merge_lights", inputs: (a: "key.lights", b: "fill.lights")),"#,
+    );
     let unit = |v: [f64; 3]| {
         let n = v.iter().map(|x| x * x).sum::<f64>().sqrt();
         v.map(|x| x / n)

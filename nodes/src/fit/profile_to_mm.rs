@@ -137,35 +137,30 @@ mod tests {
         assert_eq!(in_mm(mm.clone(), 1.0).unwrap(), mm);
     }
 
+    /// The node's outputs and warnings for `profile` at `mm_per_unit`.
+    fn sized(profile: &Profile, mm_per_unit: f64) -> (Outputs, Vec<String>) {
+        crate::fit::test_util::run_warned(
+            &ProfileToMm,
+            &[("mm_per_unit", float(mm_per_unit))],
+            vec![("profile", Value::Profile(profile.clone()))],
+        )
+        .unwrap()
+    }
+
     #[test]
     fn an_unknown_width_is_assumed_with_a_warning_and_a_given_one_is_not() {
         let widths = potato(DistanceUnit::ObjectWidth);
-        let (out, warnings) = crate::fit::test_util::run_warned(
-            &ProfileToMm,
-            &[("mm_per_unit", float(0.0))],
-            vec![("profile", Value::Profile(widths.clone()))],
-        )
-        .unwrap();
+        let (out, warnings) = sized(&widths, 0.0);
         assert_eq!(warnings.len(), 1, "{warnings:?}");
         assert!(warnings[0].contains("50 mm") && warnings[0].contains("mm_per_unit"), "{warnings:?}");
         assert_eq!(out["mm_per_unit"], Value::Scalar(bssrdf_api::Scalar(ASSUMED_WIDTH_MM)));
         assert_eq!(out["profile"], Value::Profile(in_mm(widths.clone(), ASSUMED_WIDTH_MM).unwrap()));
-        let (out, warnings) = crate::fit::test_util::run_warned(
-            &ProfileToMm,
-            &[("mm_per_unit", float(24.0))],
-            vec![("profile", Value::Profile(widths))],
-        )
-        .unwrap();
+        let (out, warnings) = sized(&widths, 24.0);
         assert!(warnings.is_empty(), "{warnings:?}");
         assert_eq!(out["mm_per_unit"], Value::Scalar(bssrdf_api::Scalar(24.0)));
         // A profile already in mm is left as it is by 0, without a warning.
         let mm = potato(DistanceUnit::Mm);
-        let (out, warnings) = crate::fit::test_util::run_warned(
-            &ProfileToMm,
-            &[("mm_per_unit", float(0.0))],
-            vec![("profile", Value::Profile(mm.clone()))],
-        )
-        .unwrap();
+        let (out, warnings) = sized(&mm, 0.0);
         assert!(warnings.is_empty() && out["profile"] == Value::Profile(mm));
     }
 

@@ -160,9 +160,9 @@ pub(crate) fn estimate(image: &Image, matte: &Mask, p: &P) -> Result<Estimate, N
     // `inflation`), times depth_scale.
     let top_px = p.depth_scale * (inflation::depth_factor(aspect) * hmax).sqrt();
 
-    let grad_q = gradient(&q, matte, true);
-    let grad_b = gradient(&b, matte, false);
-    let grad_d = gradient(&detail, matte, false);
+    let grad_q = super::gradient(&q, matte, 1.0, true);
+    let grad_b = super::gradient(&b, matte, 1.0, false);
+    let grad_d = super::gradient(&detail, matte, 1.0, false);
     let mut depth = vec![0f32; w * h];
     let mut normals = vec![[0f32; 3]; w * h];
     for &i in &obj {
@@ -176,8 +176,7 @@ pub(crate) fn estimate(image: &Image, matte: &Mask, p: &P) -> Result<Estimate, N
             let d_qn = (grad_q[i][a] * tilt[i] + q[i] * p.shading * grad_b[i][a]) / tmax;
             top_px * (d_b * d_qn * m + base_height * relief * grad_d[i][a])
         });
-        let len = (grad[0] * grad[0] + grad[1] * grad[1] + 1.0).sqrt();
-        normals[i] = [(-grad[0] / len) as f32, (-grad[1] / len) as f32, (1.0 / len) as f32];
+        normals[i] = super::normal_of_gradient(grad).map(|v| v as f32);
     }
     if let Some(&i) = obj.iter().find(|&&i| !depth[i].is_finite() || !normals[i].iter().all(|v| v.is_finite())) {
         return Err(NodeError::new(format!(
@@ -193,42 +192,6 @@ pub(crate) fn estimate(image: &Image, matte: &Mask, p: &P) -> Result<Estimate, N
         width_px,
         reversed,
     })
-}
-
-/// The gradient (d/dx, d/dy) of a field over the object pixels, in units per pixel, y up:
-/// central differences, one-sided where a neighbour is off the object. With
-/// `zero_outside`, background neighbours count as 0 (a field with that boundary value
-/// there, as the Poisson solution), so the differences stay central everywhere.
-fn gradient(field: &[f64], matte: &Mask, zero_outside: bool) -> Vec<[f64; 2]> {
-    let (w, h) = (matte.width, matte.height);
-    let value = |r: isize, c: isize| -> Option<f64> {
-        if r < 0 || c < 0 || r as usize >= h || c as usize >= w {
-            return zero_outside.then_some(0.0);
-        }
-        let i = r as usize * w + c as usize;
-        if matte.data[i] {
-            Some(field[i])
-        } else {
-            zero_outside.then_some(0.0)
-        }
-    };
-    let slope = |a: Option<f64>, here: f64, b: Option<f64>| match (a, b) {
-        (Some(a), Some(b)) => (b - a) / 2.0,
-        (Some(a), None) => here - a,
-        (None, Some(b)) => b - here,
-        (None, None) => 0.0,
-    };
-    (0..w * h)
-        .map(|i| {
-            if !matte.data[i] {
-                return [0.0; 2];
-            }
-            let (r, c) = ((i / w) as isize, (i % w) as isize);
-            let here = field[i];
-            // Row 0 is the top: +y is the row above.
-            [slope(value(r, c - 1), here, value(r, c + 1)), slope(value(r + 1, c), here, value(r - 1, c))]
-        })
-        .collect()
 }
 
 impl Node for DepthLayers {

@@ -209,28 +209,15 @@ pub(crate) fn depth_factor(aspect: f64) -> f64 {
 /// the matte's aspect), from central differences of the smooth h (0 on the background):
 /// `None` off the object.
 pub(crate) fn silhouette_normals(matte: &Mask) -> Vec<Option<[f64; 3]>> {
-    let (w, h) = (matte.width, matte.height);
     let field = poisson(matte);
     let k = depth_factor(aspect_ratio(matte));
-    let at = |r: isize, c: isize| -> f64 {
-        if r < 0 || c < 0 || r as usize >= h || c as usize >= w {
-            0.0
-        } else {
-            field[r as usize * w + c as usize]
-        }
-    };
-    (0..w * h)
-        .map(|i| {
-            if !matte.data[i] {
-                return None;
-            }
-            let (r, c) = ((i / w) as isize, (i % w) as isize);
-            // z = sqrt(k h): grad z = k grad h / (2 z); y is up, rows go down.
+    super::gradient(&field, matte, 1.0, true)
+        .into_iter()
+        .enumerate()
+        .map(|(i, g)| {
+            // z = sqrt(k h): grad z = k grad h / (2 z).
             let z = (k * field[i]).max(1e-300).sqrt();
-            let gx = k * (at(r, c + 1) - at(r, c - 1)) / 2.0 / (2.0 * z);
-            let gy = k * (at(r - 1, c) - at(r + 1, c)) / 2.0 / (2.0 * z);
-            let len = (gx * gx + gy * gy + 1.0).sqrt();
-            Some([-gx / len, -gy / len, 1.0 / len])
+            matte.data[i].then(|| super::normal_of_gradient(g.map(|d| k * d / (2.0 * z))))
         })
         .collect()
 }

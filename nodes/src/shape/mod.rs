@@ -186,42 +186,61 @@ pub(crate) fn arc(d: f64, radius: f64) -> f64 {
     (t * (2.0 - t)).sqrt()
 }
 
+/// The gradient (d/dx, d/dy) of a field over the object pixels, y up, for pixels of side
+/// `step`: central differences, one-sided where a neighbour is off the object, so the
+/// background never enters. With `zero_outside`, background neighbours count as 0 instead
+/// (a field with that boundary value there, as the Poisson inflation), so the differences
+/// stay central everywhere. Zero off the object.
+pub(crate) fn gradient(field: &[f64], matte: &Mask, step: f64, zero_outside: bool) -> Vec<[f64; 2]> {
+    let (w, h) = (matte.width, matte.height);
+    let value = |r: isize, c: isize| -> Option<f64> {
+        if r < 0 || c < 0 || r as usize >= h || c as usize >= w {
+            return zero_outside.then_some(0.0);
+        }
+        let i = r as usize * w + c as usize;
+        if matte.data[i] {
+            Some(field[i])
+        } else {
+            zero_outside.then_some(0.0)
+        }
+    };
+    // The derivative along one axis from the neighbours before (`a`) and after (`b`).
+    let slope = |a: Option<f64>, here: f64, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) => (b - a) / (2.0 * step),
+        (Some(a), None) => (here - a) / step,
+        (None, Some(b)) => (b - here) / step,
+        (None, None) => 0.0,
+    };
+    (0..w * h)
+        .map(|i| {
+            if !matte.data[i] {
+                return [0.0; 2];
+            }
+            let (r, c) = ((i / w) as isize, (i % w) as isize);
+            let here = field[i];
+            // Row 0 is the top: +y is the row above.
+            [slope(value(r, c - 1), here, value(r, c + 1)), slope(value(r + 1, c), here, value(r - 1, c))]
+        })
+        .collect()
+}
+
+/// The unit normal of a surface z(x, y) with gradient `grad`: (-dz/dx, -dz/dy, 1), normalised.
+pub(crate) fn normal_of_gradient(grad: [f64; 2]) -> [f64; 3] {
+    let len = (grad[0] * grad[0] + grad[1] * grad[1] + 1.0).sqrt();
+    [-grad[0] / len, -grad[1] / len, 1.0 / len]
+}
+
 /// Unit normals of a depth map over the matte, from central differences of z over the
 /// pixel side `pixel_size` (in the depth's unit); one-sided where a neighbour is off the
 /// object, so the background never enters. z >= 0 by construction: the camera sees the front.
 pub(crate) fn normals_from_depth(depth: &ScalarMap, matte: &Mask, pixel_size: f64) -> NormalMap {
-    let (w, h) = (matte.width, matte.height);
-    let z = |r: usize, c: usize| depth.data[r * w + c] as f64;
-    let on = |r: isize, c: isize| {
-        r >= 0 && c >= 0 && (r as usize) < h && (c as usize) < w && matte.data[r as usize * w + c as usize]
-    };
-    // The derivative along one axis from the neighbours before (`a`) and after (`b`).
-    let slope = |a: Option<f64>, here: f64, b: Option<f64>| match (a, b) {
-        (Some(a), Some(b)) => (b - a) / (2.0 * pixel_size),
-        (Some(a), None) => (here - a) / pixel_size,
-        (None, Some(b)) => (b - here) / pixel_size,
-        (None, None) => 0.0,
-    };
-    let data = (0..w * h)
-        .map(|p| {
-            if !matte.data[p] {
-                return [0.0; 3];
-            }
-            let (r, c) = (p / w, p % w);
-            let (ri, ci) = (r as isize, c as isize);
-            let here = z(r, c);
-            let left = on(ri, ci - 1).then(|| z(r, c - 1));
-            let right = on(ri, ci + 1).then(|| z(r, c + 1));
-            // Row 0 is the top: +y is the row above.
-            let below = on(ri + 1, ci).then(|| z(r + 1, c));
-            let above = on(ri - 1, ci).then(|| z(r - 1, c));
-            let dx = slope(left, here, right);
-            let dy = slope(below, here, above);
-            let len = (dx * dx + dy * dy + 1.0).sqrt();
-            [(-dx / len) as f32, (-dy / len) as f32, (1.0 / len) as f32]
-        })
+    let z: Vec<f64> = depth.data.iter().map(|&v| v as f64).collect();
+    let data = gradient(&z, matte, pixel_size, false)
+        .into_iter()
+        .zip(&matte.data)
+        .map(|(g, &on)| if on { normal_of_gradient(g).map(|v| v as f32) } else { [0.0; 3] })
         .collect();
-    NormalMap(Grid::from_vec(w, h, data))
+    NormalMap(Grid::from_vec(matte.width, matte.height, data))
 }
 
 #[cfg(test)]
