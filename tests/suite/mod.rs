@@ -1,3 +1,4 @@
+mod appearance;
 mod cache;
 mod cli;
 mod controlled;

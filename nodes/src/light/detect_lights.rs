@@ -914,7 +914,7 @@ impl Node for DetectLights {
          photograph."
     }
     fn version(&self) -> u32 {
-        2
+        3
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![

@@ -214,7 +214,7 @@ impl Node for DepthLayers {
     }
 
     fn version(&self) -> u32 {
-        2
+        3
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

@@ -18,150 +18,288 @@
 //! moments (b / a for an ellipse), makes the object as deep as its outline is narrow,
 //! exactly for every ellipse and close to it for other outlines.
 //!
-//! The equation is solved by cascadic conjugate gradients: the matte is halved down to a
-//! few thousand pixels, solved there, and each finer level starts from the coarser
-//! solution (h grows with the square of the scale), so the fine levels only remove the
-//! high-frequency error, which conjugate gradients do in few iterations.
+//! The equation is solved by conjugate gradients preconditioned with one multigrid V-cycle:
+//! the matte is halved level by level down to a few hundred pixels (a coarse pixel is on the
+//! object when most of its fine pixels are), red-black Gauss-Seidel sweeps remove the
+//! high-frequency error on each level and the coarser levels the smooth error, so a few
+//! iterations reach the tolerance at any size. Because the coarse mattes only approximate
+//! the fine one near the outline, the V-cycle is not an exact symmetric operator; the
+//! flexible (Polak-Ribiere) form of conjugate gradients tolerates that.
 
 use bssrdf_api::Mask;
 
-/// The coarsest level has at most about this many object pixels.
-const COARSEST_PIXELS: usize = 4096;
-/// Relative residual at which each level stops.
+/// The coarsest level has at most about this many object pixels; it is solved by plain
+/// conjugate gradients.
+const COARSEST_PIXELS: usize = 400;
+/// Relative residual (RMS residual against the unit right-hand side) at which the solve stops.
 const TOLERANCE: f64 = 1e-7;
+/// Gauss-Seidel sweeps before and after each coarse correction.
+const SMOOTHING_SWEEPS: usize = 2;
+/// Outer iterations allowed; a V-cycle gains about a digit each, so this is never reached
+/// unless the matte is degenerate.
+const MAX_ITERATIONS: usize = 100;
+
+/// Marks the background in neighbour lists.
+const NONE: u32 = u32::MAX;
 
 /// The solution of -lap h = 1 on the matte's pixels (h = 0 off the object and outside the
 /// image), in squared pixels, row-major; 0 off the object.
 pub(crate) fn poisson(matte: &Mask) -> Vec<f64> {
-    solve_level(&matte.data, matte.width, matte.height)
+    let levels = Level::hierarchy(&matte.data, matte.width, matte.height);
+    let fine = &levels[0];
+    let mut out = vec![0.0; matte.width * matte.height];
+    if fine.obj.is_empty() {
+        return out;
+    }
+    let rhs = vec![1.0; fine.len()];
+    let (h, _) = preconditioned_cg(&levels, &rhs);
+    for (k, &p) in fine.obj.iter().enumerate() {
+        out[p as usize] = h[k];
+    }
+    out
 }
 
-fn solve_level(mask: &[bool], w: usize, h: usize) -> Vec<f64> {
-    let count = mask.iter().filter(|&&m| m).count();
-    let start = if count > COARSEST_PIXELS && w >= 8 && h >= 8 {
-        let (cw, ch) = (w.div_ceil(2), h.div_ceil(2));
-        // A coarse pixel is on the object when most of its fine pixels are.
-        let coarse: Vec<bool> = (0..cw * ch)
-            .map(|p| {
-                let (r, c) = (p / cw, p % cw);
-                let on = [(0, 0), (0, 1), (1, 0), (1, 1)]
-                    .iter()
-                    .filter(|(dr, dc)| {
-                        let (rr, cc) = (2 * r + dr, 2 * c + dc);
-                        rr < h && cc < w && mask[rr * w + cc]
-                    })
-                    .count();
-                on >= 2
+/// One grid of the hierarchy: its object pixels and their four neighbours.
+struct Level {
+    w: usize,
+    h: usize,
+    /// Row-major pixel index of each object pixel, in row-major order.
+    obj: Vec<u32>,
+    /// Per object pixel: left, right, up, down neighbour in `obj` order, or [`NONE`].
+    neighbours: Vec<[u32; 4]>,
+    /// Per object pixel: whether (row + column) is even (the red set of Gauss-Seidel).
+    red: Vec<bool>,
+}
+
+impl Level {
+    fn new(mask: &[bool], w: usize, h: usize) -> Level {
+        let obj: Vec<u32> = (0..w * h).filter(|&p| mask[p]).map(|p| p as u32).collect();
+        let mut index = vec![NONE; w * h];
+        for (k, &p) in obj.iter().enumerate() {
+            index[p as usize] = k as u32;
+        }
+        let neighbours = obj
+            .iter()
+            .map(|&p| {
+                let p = p as usize;
+                let (r, c) = (p / w, p % w);
+                [
+                    if c > 0 { index[p - 1] } else { NONE },
+                    if c + 1 < w { index[p + 1] } else { NONE },
+                    if r > 0 { index[p - w] } else { NONE },
+                    if r + 1 < h { index[p + w] } else { NONE },
+                ]
             })
             .collect();
-        let hc = solve_level(&coarse, cw, ch);
-        prolong(&hc, &coarse, cw, ch, mask, w, h)
-    } else {
-        vec![0.0; w * h]
-    };
-    conjugate_gradients(mask, w, h, start)
-}
-
-/// Bilinear interpolation of a coarse solution onto the fine grid, times 4 (h scales with
-/// the square of length), over the fine object pixels.
-fn prolong(hc: &[f64], coarse: &[bool], cw: usize, ch: usize, mask: &[bool], w: usize, h: usize) -> Vec<f64> {
-    let at = |r: isize, c: isize| -> Option<f64> {
-        (r >= 0 && c >= 0 && (r as usize) < ch && (c as usize) < cw && coarse[r as usize * cw + c as usize])
-            .then(|| hc[r as usize * cw + c as usize])
-    };
-    (0..w * h)
-        .map(|p| {
-            if !mask[p] {
-                return 0.0;
-            }
-            let (r, c) = (p / w, p % w);
-            // Fine pixel centre in coarse pixel coordinates (coarse centres at integers).
-            let (y, x) = ((r as f64 + 0.5) / 2.0 - 0.5, (c as f64 + 0.5) / 2.0 - 0.5);
-            let (r0, c0) = (y.floor(), x.floor());
-            let (fy, fx) = (y - r0, x - c0);
-            let (mut s, mut wsum) = (0.0, 0.0);
-            for (dr, wr) in [(0, 1.0 - fy), (1, fy)] {
-                for (dc, wc) in [(0, 1.0 - fx), (1, fx)] {
-                    // Off-object coarse pixels hold h = 0, the boundary value.
-                    let v = at(r0 as isize + dr, c0 as isize + dc).unwrap_or(0.0);
-                    s += wr * wc * v;
-                    wsum += wr * wc;
-                }
-            }
-            4.0 * s / wsum
-        })
-        .collect()
-}
-
-/// Conjugate gradients on the five-point Laplacian over the object pixels from `x`.
-fn conjugate_gradients(mask: &[bool], w: usize, h: usize, mut x: Vec<f64>) -> Vec<f64> {
-    let obj: Vec<usize> = (0..w * h).filter(|&p| mask[p]).collect();
-    if obj.is_empty() {
-        return x;
+        let red = obj.iter().map(|&p| (p as usize / w + p as usize % w) % 2 == 0).collect();
+        Level { w, h, obj, neighbours, red }
     }
-    // Neighbour indices into `obj` order, usize::MAX for the background (h = 0).
-    let mut index = vec![usize::MAX; w * h];
-    for (k, &p) in obj.iter().enumerate() {
-        index[p] = k;
+
+    /// The matte and its halvings, finest first, down to [`COARSEST_PIXELS`].
+    fn hierarchy(mask: &[bool], w: usize, h: usize) -> Vec<Level> {
+        let mut levels = vec![Level::new(mask, w, h)];
+        let mut mask = mask.to_vec();
+        let (mut w, mut h) = (w, h);
+        while levels.last().is_some_and(|l| l.len() > COARSEST_PIXELS) && w >= 8 && h >= 8 {
+            let (cw, ch) = (w.div_ceil(2), h.div_ceil(2));
+            let coarse: Vec<bool> = (0..cw * ch)
+                .map(|p| {
+                    let (r, c) = (p / cw, p % cw);
+                    let on = [(0, 0), (0, 1), (1, 0), (1, 1)]
+                        .iter()
+                        .filter(|(dr, dc)| {
+                            let (rr, cc) = (2 * r + dr, 2 * c + dc);
+                            rr < h && cc < w && mask[rr * w + cc]
+                        })
+                        .count();
+                    on >= 2
+                })
+                .collect();
+            if !coarse.iter().any(|&m| m) {
+                break;
+            }
+            levels.push(Level::new(&coarse, cw, ch));
+            (mask, w, h) = (coarse, cw, ch);
+        }
+        levels
     }
-    let neighbours: Vec<[usize; 4]> = obj
-        .iter()
-        .map(|&p| {
-            let (r, c) = (p / w, p % w);
-            [
-                if c > 0 { index[p - 1] } else { usize::MAX },
-                if c + 1 < w { index[p + 1] } else { usize::MAX },
-                if r > 0 { index[p - w] } else { usize::MAX },
-                if r + 1 < h { index[p + w] } else { usize::MAX },
-            ]
-        })
-        .collect();
-    let apply = |v: &[f64], out: &mut [f64]| {
-        for (k, nb) in neighbours.iter().enumerate() {
+
+    fn len(&self) -> usize {
+        self.obj.len()
+    }
+
+    /// out = L v, the five-point operator 4 v - sum of the neighbours (background 0).
+    fn apply(&self, v: &[f64], out: &mut [f64]) {
+        for (k, nb) in self.neighbours.iter().enumerate() {
             let mut s = 4.0 * v[k];
             for &j in nb {
-                if j != usize::MAX {
-                    s -= v[j];
+                if j != NONE {
+                    s -= v[j as usize];
                 }
             }
             out[k] = s;
         }
-    };
-    let n = obj.len();
-    let mut u: Vec<f64> = obj.iter().map(|&p| x[p]).collect();
-    let mut ax = vec![0.0; n];
-    apply(&u, &mut ax);
-    let mut res: Vec<f64> = ax.iter().map(|a| 1.0 - a).collect();
-    let mut dir = res.clone();
-    let mut rr: f64 = res.iter().map(|v| v * v).sum();
-    let target = TOLERANCE * TOLERANCE * n as f64;
-    let mut ad = vec![0.0; n];
-    // Conjugate gradients converge in at most n steps in exact arithmetic; a few times the
-    // object's diameter is plenty from a cascadic start.
-    let max_iterations = 20 * (w + h) + 100;
-    for _ in 0..max_iterations {
+    }
+
+    /// One Gauss-Seidel pass over the red (`red` true) or the black pixels.
+    fn relax(&self, b: &[f64], x: &mut [f64], red: bool) {
+        for (k, nb) in self.neighbours.iter().enumerate() {
+            if self.red[k] != red {
+                continue;
+            }
+            let mut s = b[k];
+            for &j in nb {
+                if j != NONE {
+                    s += x[j as usize];
+                }
+            }
+            x[k] = 0.25 * s;
+        }
+    }
+
+    /// The coarse right-hand side of a fine residual: the sum over each coarse pixel's four
+    /// fine pixels, since a coarse pixel is twice as wide and the operator scales with the
+    /// square of the pixel size (4 times the mean).
+    fn restrict(&self, fine: &Level, r: &[f64]) -> Vec<f64> {
+        let mut index = vec![NONE; self.w * self.h];
+        for (k, &p) in self.obj.iter().enumerate() {
+            index[p as usize] = k as u32;
+        }
+        let mut out = vec![0.0; self.len()];
+        for (k, &p) in fine.obj.iter().enumerate() {
+            let p = p as usize;
+            let (row, col) = (p / fine.w, p % fine.w);
+            let q = index[(row / 2) * self.w + col / 2];
+            if q != NONE {
+                out[q as usize] += r[k];
+            }
+        }
+        out
+    }
+
+    /// Bilinear interpolation of a coarse correction onto the fine object pixels (coarse
+    /// background holds 0, the boundary value), added to `x`.
+    fn prolong_add(&self, fine: &Level, e: &[f64], x: &mut [f64]) {
+        let mut grid = vec![0.0; self.w * self.h];
+        for (k, &p) in self.obj.iter().enumerate() {
+            grid[p as usize] = e[k];
+        }
+        let at = |r: isize, c: isize| -> f64 {
+            if r >= 0 && c >= 0 && (r as usize) < self.h && (c as usize) < self.w {
+                grid[r as usize * self.w + c as usize]
+            } else {
+                0.0
+            }
+        };
+        for (k, &p) in fine.obj.iter().enumerate() {
+            let p = p as usize;
+            let (r, c) = (p / fine.w, p % fine.w);
+            // Fine pixel centre in coarse pixel coordinates (coarse centres at integers).
+            let (y, xc) = ((r as f64 + 0.5) / 2.0 - 0.5, (c as f64 + 0.5) / 2.0 - 0.5);
+            let (r0, c0) = (y.floor(), xc.floor());
+            let (fy, fx) = (y - r0, xc - c0);
+            let (r0, c0) = (r0 as isize, c0 as isize);
+            x[k] += (1.0 - fy) * ((1.0 - fx) * at(r0, c0) + fx * at(r0, c0 + 1))
+                + fy * ((1.0 - fx) * at(r0 + 1, c0) + fx * at(r0 + 1, c0 + 1));
+        }
+    }
+}
+
+/// One V-cycle from zero for L x = b on `levels[0]`: an approximate inverse of L.
+fn v_cycle(levels: &[Level], b: &[f64]) -> Vec<f64> {
+    let level = &levels[0];
+    if levels.len() == 1 {
+        return plain_cg(level, b);
+    }
+    let mut x = vec![0.0; level.len()];
+    for _ in 0..SMOOTHING_SWEEPS {
+        level.relax(b, &mut x, true);
+        level.relax(b, &mut x, false);
+    }
+    let mut lx = vec![0.0; level.len()];
+    level.apply(&x, &mut lx);
+    let r: Vec<f64> = b.iter().zip(&lx).map(|(b, l)| b - l).collect();
+    let coarse = &levels[1];
+    let e = v_cycle(&levels[1..], &coarse.restrict(level, &r));
+    coarse.prolong_add(level, &e, &mut x);
+    // The reverse order keeps the cycle close to symmetric.
+    for _ in 0..SMOOTHING_SWEEPS {
+        level.relax(b, &mut x, false);
+        level.relax(b, &mut x, true);
+    }
+    x
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(a, b)| a * b).sum()
+}
+
+/// Flexible conjugate gradients for L h = b on the finest level, each residual
+/// preconditioned by a V-cycle; returns the solution and the iterations taken.
+fn preconditioned_cg(levels: &[Level], b: &[f64]) -> (Vec<f64>, usize) {
+    let level = &levels[0];
+    let n = level.len();
+    let target = TOLERANCE * TOLERANCE * dot(b, b);
+    let mut x = vec![0.0; n];
+    let mut r = b.to_vec();
+    let mut z = v_cycle(levels, &r);
+    let mut p = z.clone();
+    let mut rz = dot(&r, &z);
+    let mut q = vec![0.0; n];
+    let mut iterations = 0;
+    while iterations < MAX_ITERATIONS && dot(&r, &r) > target {
+        iterations += 1;
+        level.apply(&p, &mut q);
+        let pq = dot(&p, &q);
+        if pq <= 0.0 || rz <= 0.0 {
+            break;
+        }
+        let alpha = rz / pq;
+        for k in 0..n {
+            x[k] += alpha * p[k];
+            r[k] -= alpha * q[k];
+        }
+        let z_next = v_cycle(levels, &r);
+        let rz_next = dot(&r, &z_next);
+        let beta = ((rz_next - dot(&r, &z)) / rz).max(0.0);
+        rz = rz_next;
+        z = z_next;
+        for k in 0..n {
+            p[k] = z[k] + beta * p[k];
+        }
+    }
+    (x, iterations)
+}
+
+/// Plain conjugate gradients for L x = b from zero, for the coarsest level.
+fn plain_cg(level: &Level, b: &[f64]) -> Vec<f64> {
+    let n = level.len();
+    let mut x = vec![0.0; n];
+    let mut r = b.to_vec();
+    let mut p = r.clone();
+    let mut rr = dot(&r, &r);
+    let target = 1e-24 * rr;
+    let mut q = vec![0.0; n];
+    for _ in 0..4 * n + 10 {
         if rr <= target {
             break;
         }
-        apply(&dir, &mut ad);
-        let dad: f64 = dir.iter().zip(&ad).map(|(a, b)| a * b).sum();
-        if dad <= 0.0 {
+        level.apply(&p, &mut q);
+        let pq = dot(&p, &q);
+        if pq <= 0.0 {
             break;
         }
-        let alpha = rr / dad;
+        let alpha = rr / pq;
         for k in 0..n {
-            u[k] += alpha * dir[k];
-            res[k] -= alpha * ad[k];
+            x[k] += alpha * p[k];
+            r[k] -= alpha * q[k];
         }
-        let next: f64 = res.iter().map(|v| v * v).sum();
+        let next = dot(&r, &r);
         let beta = next / rr;
         rr = next;
         for k in 0..n {
-            dir[k] = res[k] + beta * dir[k];
+            p[k] = r[k] + beta * p[k];
         }
-    }
-    for (k, &p) in obj.iter().enumerate() {
-        x[p] = u[k];
     }
     x
 }
@@ -281,6 +419,20 @@ mod tests {
         let kink = (z(99) - 2.0 * z(100) + z(101)).abs();
         let curve = (z(89) - 2.0 * z(90) + z(91)).abs();
         assert!(kink < 3.0 * curve + 0.05, "{kink} {curve}");
+    }
+
+    #[test]
+    fn the_solve_takes_a_few_iterations_at_any_size_and_meets_its_residual() {
+        for (w, a, b) in [(64, 25.0, 18.0), (240, 100.0, 60.0), (700, 330.0, 140.0)] {
+            let m = ellipse(w, w, a, b, 20.0);
+            let levels = Level::hierarchy(&m.data, w, w);
+            let (h, iterations) = preconditioned_cg(&levels, &vec![1.0; levels[0].len()]);
+            let mut lh = vec![0.0; h.len()];
+            levels[0].apply(&h, &mut lh);
+            let rms = (lh.iter().map(|v| (v - 1.0).powi(2)).sum::<f64>() / h.len() as f64).sqrt();
+            println!("{w} px: {} levels, {iterations} iterations, residual {rms:.1e}", levels.len());
+            assert!(iterations <= 20 && rms <= TOLERANCE, "{iterations} {rms}");
+        }
     }
 
     #[test]
