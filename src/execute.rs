@@ -7,7 +7,9 @@
 //!    reported, removed, and its node moves to the must-run set (which may pull more
 //!    values in), until the sets are stable.
 //! 3. Must-run nodes run on rayon as soon as their inputs are ready; each result is stored
-//!    in the cache when it is produced. A failing node stops its dependents, not the others.
+//!    in the cache when it is produced. A failing node stops its dependents, not the others:
+//!    each needed node ends `ran`, `cached`, `failed` (its error kept) or `skipped` (a node
+//!    upstream failed), and the targets that were made are returned with the error.
 //!
 //! Warnings are part of a result. A node's own warnings ([`RunContext::warn`]) are stored
 //! in its entry together with those of the nodes upstream of it, by key: a node's warnings
@@ -38,6 +40,10 @@ use crate::validate::Plan;
 pub enum Status {
     Ran,
     Cached,
+    /// The node ran and returned an error or panicked ([`NodeReport::error`] says which).
+    Failed,
+    /// The node had to run but could not: a node upstream of it failed.
+    Skipped,
 }
 
 /// One thing the scheduler did, in order.
@@ -59,6 +65,9 @@ pub struct NodeReport {
     pub status: Status,
     pub seconds: f64,
     pub key: String,
+    /// Why a `failed` node failed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
 }
 
 /// What a run did. `nodes` lists the needed nodes in topological order.
@@ -85,12 +94,19 @@ impl RunReport {
     }
 }
 
-/// A node failed; the message names it.
-#[derive(Debug)]
+/// A node failed; the message names it. The targets that did not depend on a failed
+/// node were still made, and are here to be written.
 pub struct RunError {
     pub messages: Vec<String>,
     /// Boxed: errors travel through many `Result`s and should stay small.
     pub report: Box<RunReport>,
+    pub targets: Vec<Target>,
+}
+
+impl std::fmt::Debug for RunError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunError").field("messages", &self.messages).field("report", &self.report).finish()
+    }
 }
 
 impl std::fmt::Display for RunError {
@@ -140,6 +156,8 @@ struct Shared<'a> {
     events: Mutex<Vec<Event>>,
     seconds: Vec<Mutex<f64>>,
     errors: Mutex<Vec<String>>,
+    /// The message of each node that failed.
+    failed: Mutex<BTreeMap<usize, String>>,
     /// Warnings of nodes that failed: in the run's report, in no entry.
     failed_warnings: Mutex<BTreeMap<usize, Vec<String>>>,
     cache_warnings: Mutex<Vec<String>>,
@@ -232,6 +250,7 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
         events: Mutex::new(events),
         seconds: load_seconds.into_iter().map(Mutex::new).collect(),
         errors: Mutex::new(Vec::new()),
+        failed: Mutex::new(BTreeMap::new()),
         failed_warnings: Mutex::new(BTreeMap::new()),
         cache_warnings: Mutex::new(cache_warnings),
         overall,
@@ -257,6 +276,13 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
         known.extend(made.warned.iter().map(|(k, w)| (*k, w.clone())));
     }
     let failed_warnings = shared.failed_warnings.into_inner().expect("no panics while locked");
+    let failed = shared.failed.into_inner().expect("no panics while locked");
+    let status = |i: usize| match (must_run[i], failed.get(&i), values[i].is_some()) {
+        (false, _, _) => Status::Cached,
+        (true, Some(_), _) => Status::Failed,
+        (true, None, true) => Status::Ran,
+        (true, None, false) => Status::Skipped,
+    };
     let warnings = plan
         .order
         .iter()
@@ -276,37 +302,34 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
             .map(|&i| NodeReport {
                 id: plan.nodes[i].id.clone(),
                 kind: plan.nodes[i].kind.kind().to_string(),
-                status: if must_run[i] { Status::Ran } else { Status::Cached },
+                status: status(i),
                 seconds: *shared.seconds[i].lock().expect("no panics while locked"),
                 key: keys[i].hex(),
+                error: failed.get(&i).cloned(),
             })
             .collect(),
         warnings,
         events: shared.events.into_inner().expect("no panics while locked"),
         cache_warnings: shared.cache_warnings.into_inner().expect("no panics while locked"),
     };
-    let errors = shared.errors.into_inner().expect("no panics while locked");
-    if !errors.is_empty() {
-        return Err(RunError { messages: errors, report: Box::new(report) });
-    }
+    let mut errors = shared.errors.into_inner().expect("no panics while locked");
     let mut out = Vec::new();
     for (i, port) in &plan.targets {
-        let made = values[*i].as_ref().expect("every target has run or loaded");
+        // A target is missing only when its node failed or was skipped: the errors say why.
+        let Some(made) = values[*i].as_ref() else { continue };
         match made.values.get(port) {
             Some(v) => {
                 out.push(Target { index: *i, node: plan.nodes[*i].id.clone(), port: port.clone(), value: v.clone() })
             }
-            None => {
-                return Err(RunError {
-                    messages: vec![format!(
-                        "node `{}` ({}) produced no output `{port}`",
-                        plan.nodes[*i].id,
-                        plan.nodes[*i].kind.kind()
-                    )],
-                    report: Box::new(report),
-                })
-            }
+            None => errors.push(format!(
+                "node `{}` ({}) produced no output `{port}`",
+                plan.nodes[*i].id,
+                plan.nodes[*i].kind.kind()
+            )),
         }
+    }
+    if !errors.is_empty() {
+        return Err(RunError { messages: errors, report: Box::new(report), targets: out });
     }
     Ok(RunOutput { report, targets: out, keys })
 }
@@ -392,6 +415,7 @@ fn run_node<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
         }
         Err(msg) => {
             shared.events.lock().expect("no panics while locked").push(Event::Failed(node.id.clone()));
+            shared.failed.lock().expect("no panics while locked").insert(i, msg.clone());
             shared.errors.lock().expect("no panics while locked").push(msg);
             if !own.is_empty() {
                 shared.failed_warnings.lock().expect("no panics while locked").insert(i, own);

@@ -160,23 +160,16 @@ fn run(command: Command) -> Result<ExitCode> {
         Command::Run { graph, overrides, out, cache } => {
             let request = session.request(&graph, &overrides.sets, &overrides.swaps);
             let config = config(&cache, out);
+            let out_dir = session.out_dir(&request, &config);
             let output = session.run(&request, &config).map_err(|e| {
-                // A failed run has no run.json: what the other nodes warned of is said here.
                 if let SessionError::Run(failed) = &e {
                     print_warnings(&failed.report);
+                    eprintln!("{}; what did not depend on it is in {}", summary(&failed.report), out_dir.display());
                 }
                 report(e)
             })?;
-            let r = &output.report;
-            print_warnings(r);
-            let ran = r.ids_with(Status::Ran).len();
-            eprintln!(
-                "{} nodes: {ran} ran, {} cached, {:.3} s; outputs in {}",
-                r.nodes.len(),
-                r.nodes.len() - ran,
-                r.seconds,
-                session.out_dir(&request, &config).display()
-            );
+            print_warnings(&output.report);
+            eprintln!("{}; outputs in {}", summary(&output.report), out_dir.display());
             Ok(ExitCode::SUCCESS)
         }
         Command::Check { graph, overrides } => {
@@ -222,14 +215,25 @@ fn run(command: Command) -> Result<ExitCode> {
                     eprintln!("warning: {w} (variant {})", r.variant);
                 }
             }
-            for r in rows.iter().filter(|r| r.fields.get("status").is_some_and(|s| s == "failed")) {
+            let failed: Vec<_> =
+                rows.iter().filter(|r| r.fields.get("status").is_some_and(|s| s == "failed")).collect();
+            for r in &failed {
                 eprintln!(
                     "warning: variant {} failed: {}",
                     r.variant,
                     r.fields.get("error").cloned().unwrap_or_default()
                 );
             }
-            eprintln!("{} variants; tables in {} and sweep.md", rows.len(), out.join("sweep.csv").display());
+            eprintln!(
+                "{} variants ({} failed); tables in {} and sweep.md",
+                rows.len(),
+                failed.len(),
+                out.join("sweep.csv").display()
+            );
+            // Some variants failing is a result; none succeeding is a failed sweep.
+            if !rows.is_empty() && failed.len() == rows.len() {
+                return Err(anyhow!("every variant of the sweep failed; the first: {}", failed[0].variant));
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Cache { action, cache_dir } => {
@@ -279,6 +283,18 @@ fn say(text: std::fmt::Arguments) -> Result<()> {
         Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => std::process::exit(0),
         Err(e) => Err(anyhow!("cannot write to standard output: {e}")),
     }
+}
+
+/// "12 nodes: 3 ran, 9 cached, 0.41 s", with the failed and skipped counts when there are any.
+fn summary(r: &bssrdf::execute::RunReport) -> String {
+    let count = |s: Status| r.ids_with(s).len();
+    let mut parts = vec![format!("{} ran", count(Status::Ran)), format!("{} cached", count(Status::Cached))];
+    for (status, word) in [(Status::Failed, "failed"), (Status::Skipped, "skipped (an input failed)")] {
+        if count(status) > 0 {
+            parts.push(format!("{} {word}", count(status)));
+        }
+    }
+    format!("{} nodes: {}, {:.3} s", r.nodes.len(), parts.join(", "), r.seconds)
 }
 
 fn report(e: SessionError) -> anyhow::Error {

@@ -2,9 +2,12 @@
 //! `--set`, validate, open the cache, execute, write the outputs and `run.json`.
 //!
 //! `run.json` is a contract read by scripts:
-//! `{"graph": "...", "seconds": 1.23, "nodes": [{"id", "kind", "status": "ran"|"cached", "seconds", "key"}],
-//! "warnings": [{"node", "message"}]}`, the warnings of every needed node (ran or cached) in
-//! the topological order of `nodes`, an empty list when there are none.
+//! `{"graph": "...", "seconds": 1.23, "nodes": [{"id", "kind", "status", "seconds", "key", "error"?}],
+//! "warnings": [{"node", "message"}]}`. `status` is `ran`, `cached`, `failed` (with the
+//! node's `error`) or `skipped` (a node upstream failed); the warnings are those of every
+//! needed node in the topological order of `nodes`, an empty list when there are none. A
+//! failed run writes its `run.json` too, with every output that did not depend on the
+//! failure.
 
 use std::fmt;
 use std::path::{Component, Path, PathBuf};
@@ -137,18 +140,31 @@ impl Session {
         out_dir: &Path,
         progress: bool,
     ) -> Result<RunOutput, SessionError> {
-        let output = execute::run(plan, &RunOptions { store, progress }).map_err(SessionError::Run)?;
-        write_outputs(plan, &output, out_dir)?;
-        Ok(output)
+        match execute::run(plan, &RunOptions { store, progress }) {
+            Ok(output) => {
+                write_outputs(plan, &output.report, &output.targets, out_dir)?;
+                Ok(output)
+            }
+            // What did not depend on the failure is written, and run.json says what failed.
+            Err(failed) => {
+                write_outputs(plan, &failed.report, &failed.targets, out_dir)?;
+                Err(SessionError::Run(failed))
+            }
+        }
     }
 }
 
 /// Write every target into `out_dir`: `files` values as the files they name, records of the
 /// graph's `outputs` list as `<node>.<port>.json`; then `run.json`.
-pub fn write_outputs(plan: &Plan, output: &RunOutput, out_dir: &Path) -> Result<(), SessionError> {
+pub fn write_outputs(
+    plan: &Plan,
+    report: &execute::RunReport,
+    targets: &[execute::Target],
+    out_dir: &Path,
+) -> Result<(), SessionError> {
     let io = |path: &Path, e: std::io::Error| SessionError::Io(format!("cannot write {}: {e}", path.display()));
     std::fs::create_dir_all(out_dir).map_err(|e| io(out_dir, e))?;
-    for target in &output.targets {
+    for target in targets {
         let (node, port) = (&plan.nodes[target.index], &target.port);
         match target.value.as_ref() {
             Value::Files(files) => {
@@ -173,6 +189,6 @@ pub fn write_outputs(plan: &Plan, output: &RunOutput, out_dir: &Path) -> Result<
         }
     }
     let path = out_dir.join("run.json");
-    let text = serde_json::to_string_pretty(&output.report).unwrap_or_default();
+    let text = serde_json::to_string_pretty(report).unwrap_or_default();
     write_atomic(&path, text.as_bytes()).map_err(|e| io(&path, e))
 }

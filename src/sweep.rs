@@ -12,7 +12,7 @@ use std::path::Path;
 
 use bssrdf_api::{Value, Warning};
 
-use crate::session::{write_outputs, Request, RunConfig, Session, SessionError};
+use crate::session::{Request, RunConfig, Session, SessionError};
 use crate::store::write_atomic;
 
 /// One axis of the sweep: `--vary NODE.PARAM=V1,V2` or `--swap-each NODE=K1,K2`.
@@ -115,12 +115,8 @@ pub fn sweep(
         let mut fields = BTreeMap::new();
         let mut ran = 0;
         let mut warnings = Vec::new();
-        let result = session.plan(&request).and_then(|plan| {
-            let options = crate::execute::RunOptions { store: store.as_ref(), progress: config.progress };
-            let output = crate::execute::run(&plan, &options).map_err(SessionError::Run)?;
-            write_outputs(&plan, &output, &dir)?;
-            Ok(output)
-        });
+        let result =
+            session.plan(&request).and_then(|plan| session.run_plan(&plan, store.as_ref(), &dir, config.progress));
         match result {
             Ok(output) => {
                 fields.insert("status".to_string(), "ok".to_string());

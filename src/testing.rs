@@ -59,8 +59,9 @@ impl<'a> EventLog<'a> {
 }
 
 /// Tiny node kinds over numbers: `number`, `add`, `times_ten`, `times_hundred`,
-/// `save_number`, `file_size`, `describe`; and for warnings `doubtful` (passes a number on,
-/// warning of it) and `save_warnings` (writes the warnings upstream of it).
+/// `save_number`, `file_size`, `describe`; for warnings `doubtful` (passes a number on,
+/// warning of it) and `save_warnings` (writes the warnings upstream of it); for failures
+/// `misbehave` (fails, panics or returns the wrong type).
 pub mod fixtures {
     use bssrdf_api::{
         Files, Node, NodeError, OutputFile, Outputs, ParamSpec, PortSpec, Record, Registry, RunContext, Scalar, Value,
@@ -311,6 +312,40 @@ pub mod fixtures {
         }
     }
 
+    /// `y = x` when `how` is "none"; otherwise it returns an error ("fail"), panics
+    /// ("panic") or puts a record on its scalar port ("wrong_type"): the engine must contain
+    /// each.
+    pub struct Misbehave;
+    impl Node for Misbehave {
+        fn kind(&self) -> &'static str {
+            "misbehave"
+        }
+        fn doc(&self) -> &'static str {
+            "Passes x on, or fails in the way `how` names."
+        }
+        fn version(&self) -> u32 {
+            1
+        }
+        fn inputs(&self) -> Vec<PortSpec> {
+            vec![PortSpec::input("x", ValueType::Scalar, "input")]
+        }
+        fn outputs(&self) -> Vec<PortSpec> {
+            vec![PortSpec::output("y", ValueType::Scalar, "x")]
+        }
+        fn params(&self) -> Vec<ParamSpec> {
+            vec![ParamSpec::choice("how", &["none", "fail", "panic", "wrong_type"], "fail", "how to misbehave")]
+        }
+        fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
+            let x = scalar(ctx, "x")?;
+            match ctx.params.get("how") {
+                Some(ron::Value::String(h)) if h == "fail" => Err(NodeError::new("told to fail")),
+                Some(ron::Value::String(h)) if h == "panic" => panic!("told to panic"),
+                Some(ron::Value::String(h)) if h == "wrong_type" => Ok(out("y", Record(serde_json::json!({ "x": x })))),
+                _ => Ok(out("y", Scalar(x))),
+            }
+        }
+    }
+
     pub fn registry() -> Registry {
         let mut r = Registry::new();
         r.register(Number);
@@ -322,6 +357,7 @@ pub mod fixtures {
         r.register(Describe);
         r.register(Doubtful);
         r.register(SaveWarnings);
+        r.register(Misbehave);
         r
     }
 }

@@ -306,14 +306,30 @@ pub struct BinInfo {
 
 impl Binner {
     /// No quanta: bins are the coarse bins only.
+    ///
+    /// Panics unless `scale` is finite and >= 0, `cap` <= [`Binner::MAX_CAP`] and `cut_u`
+    /// is not NaN: every index is then below [`Binner::bins`] for any input, which the
+    /// histogram and table kernels rely on.
     pub fn coarse(scale: f64, cap: usize, cut_u: f64) -> Binner {
+        Self::check_grid(scale, cap, cut_u);
         Binner { q_base: 0, q_shift: 23, q_top: -1, scale: scale as f32, cap: cap as f32, cut: cut_u as f32 }
     }
 
+    /// The largest coarse cap: exact in f32, and far beyond any image's pair distances.
+    pub const MAX_CAP: usize = 1 << 24;
+
+    fn check_grid(scale: f64, cap: usize, cut_u: f64) {
+        assert!(scale.is_finite() && scale >= 0.0 && (scale as f32).is_finite(), "Binner: bad scale {scale}");
+        assert!(cap <= Self::MAX_CAP, "Binner: cap {cap} above {}", Self::MAX_CAP);
+        assert!(!cut_u.is_nan(), "Binner: the cut is NaN");
+    }
+
     /// Quanta of 2^-`bits` octave of u from u_min = 2^`min_exp` up to `u_max`, combined
-    /// with a coarse grid.
+    /// with a coarse grid. Panics on the arguments [`Binner::coarse`] rejects, on more than
+    /// 10 bits and on a `min_exp` outside -120..=120.
     pub fn fine(min_exp: i32, bits: u32, u_max: f64, scale: f64, cap: usize, cut_u: f64) -> Binner {
         assert!(bits <= 10 && (-120..=120).contains(&min_exp));
+        Self::check_grid(scale, cap, cut_u);
         let u_min = 2f32.powi(min_exp);
         let q_base = u_min.to_bits() as i32;
         let q_shift = 23 - bits;
@@ -338,10 +354,12 @@ impl Binner {
     #[inline(always)]
     fn coarse_with<const CUT: bool>(&self, u: f32, r: f32) -> i32 {
         let x = r * self.scale;
-        // Written as a comparison (cap for NaN too), which is one vector min; `f32::min`'s
-        // NaN rule costs two more instructions per vector.
+        // Written as comparisons (cap for NaN), which are one vector min and max each;
+        // `f32::min`'s NaN rule costs two more instructions per vector.
         let x = if x < self.cap { x } else { self.cap };
-        // SAFETY: r >= 0, so x is in [0, cap], a range that fits i32 (cap is a bin count).
+        let x = if x > 0.0 { x } else { 0.0 };
+        // SAFETY: x is in [0, cap] for any u and r (NaN went to cap, negatives to 0), and cap
+        // <= MAX_CAP (checked by the constructors) fits i32.
         let c: i32 = unsafe { x.to_int_unchecked() };
         if CUT {
             c + (u > self.cut) as i32
@@ -798,9 +816,11 @@ impl<'a, const R: usize, const S: usize> MomentScatter<'a, R, S> {
 /// A radial profile tabulated for rendering: per bin of a [`Binner`], one cubic in the
 /// quantum-local coordinate t (linear in u = r^2) for each of three channels, coefficient
 /// k of channel c at `coef[bin].0[4 k + c]`.
+/// Built only by [`ProfileTable::new`], which checks that every bin has its row: the
+/// table kernel reads rows unchecked.
 pub struct ProfileTable {
-    pub binner: Binner,
-    pub coef: Vec<TableRow>,
+    binner: Binner,
+    coef: Vec<TableRow>,
 }
 
 #[derive(Clone, Copy, Debug, Default)]
@@ -808,6 +828,20 @@ pub struct ProfileTable {
 pub struct TableRow(pub [f32; 16]);
 
 impl ProfileTable {
+    /// Panics unless `coef` holds a row for each of the binner's bins.
+    pub fn new(binner: Binner, coef: Vec<TableRow>) -> ProfileTable {
+        assert!(coef.len() >= binner.bins(), "a profile table needs {} rows, not {}", binner.bins(), coef.len());
+        ProfileTable { binner, coef }
+    }
+
+    pub fn binner(&self) -> &Binner {
+        &self.binner
+    }
+
+    /// One row per bin of [`ProfileTable::binner`].
+    pub fn rows(&self) -> &[TableRow] {
+        &self.coef
+    }
     /// Rd per channel at squared distance u (pixel units): the same arithmetic as the
     /// render kernel.
     #[inline(always)]
@@ -874,11 +908,11 @@ impl Consumer for TableRender<'_> {
             tf[l] = binner.local_t(uf);
             tb[l] = binner.local_t(ub);
         }
-        debug_assert!(self.table.coef.len() >= binner.bins());
         // One partial sum per lane: each is touched once per chunk, so consecutive pairs
         // never wait on one another's additions.
         for l in 0..LANES {
-            // SAFETY: Binner::index is below bins(), and the table has one row per bin.
+            // SAFETY: Binner::index is below bins() for any input, and ProfileTable::new
+            // checked that the table has a row per bin.
             let rowf = unsafe { self.table.coef.get_unchecked(idf[l] as usize) };
             let rowb = unsafe { self.table.coef.get_unchecked(idb[l] as usize) };
             let vf = eval_row(rowf, tf[l]);
@@ -1137,6 +1171,67 @@ pub(crate) mod testing {
 mod tests {
     use super::*;
     use bssrdf_api::{Light, LightSet};
+
+    /// Any f32 at all: random bit patterns, with the special values mixed in.
+    fn any_f32(state: &mut u64) -> f32 {
+        let bits = splitmix(state);
+        match bits % 16 {
+            0 => [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0, f32::MAX, f32::MIN][(bits >> 8) as usize % 6],
+            _ => f32::from_bits((bits >> 16) as u32),
+        }
+    }
+
+    #[test]
+    fn every_binner_index_is_a_bin_for_any_input_even_nan_negative_or_huge() {
+        let mut state = 7u64;
+        for trial in 0..200 {
+            let scale = (splitmix(&mut state) % 1000) as f64 / 7.0;
+            let cap = (splitmix(&mut state) % 300) as usize;
+            let cut = if trial % 2 == 0 { f64::INFINITY } else { (splitmix(&mut state) % 5000) as f64 };
+            let binners = [
+                Binner::coarse(scale, cap, cut),
+                Binner::fine(-((trial % 9) as i32), (trial % 6) as u32, 1e6, scale, cap, cut),
+            ];
+            for b in binners {
+                for _ in 0..2000 {
+                    let (u, r) = (any_f32(&mut state), any_f32(&mut state));
+                    let i = b.index(u, r);
+                    assert!(i >= 0 && (i as usize) < b.bins(), "{b:?}: index({u}, {r}) = {i} of {}", b.bins());
+                    assert!(b.coarse_of(u, r) >= 0);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn binner_constructors_reject_scales_and_caps_that_would_index_outside() {
+        for (scale, cap, cut) in [
+            (-1.0, 10, f64::INFINITY),
+            (f64::NAN, 10, f64::INFINITY),
+            (f64::INFINITY, 10, f64::INFINITY),
+            (1e300, 10, f64::INFINITY),
+            (1.0, Binner::MAX_CAP + 1, f64::INFINITY),
+            (1.0, 10, f64::NAN),
+        ] {
+            for fine in [false, true] {
+                let made = std::panic::catch_unwind(|| {
+                    if fine {
+                        Binner::fine(-4, 4, 1e4, scale, cap, cut)
+                    } else {
+                        Binner::coarse(scale, cap, cut)
+                    }
+                });
+                assert!(made.is_err(), "accepted scale {scale}, cap {cap}, cut {cut} (fine: {fine})");
+            }
+        }
+    }
+
+    #[test]
+    fn a_profile_table_without_a_row_per_bin_is_refused() {
+        let b = Binner::coarse(1.0, 8, f64::INFINITY);
+        assert!(std::panic::catch_unwind(|| ProfileTable::new(b, vec![TableRow::default(); 3])).is_err());
+        assert_eq!(ProfileTable::new(b, vec![TableRow::default(); b.bins()]).rows().len(), b.bins());
+    }
 
     #[test]
     fn quanta_follow_the_octaves_of_u_and_coarse_bins_split_them() {

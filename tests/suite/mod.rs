@@ -2,6 +2,7 @@ mod appearance;
 mod cache;
 mod cli;
 mod controlled;
+mod failures;
 mod relight;
 mod report;
 mod scenes;

@@ -261,7 +261,7 @@ pub(crate) fn profile_table(channels: &[ChannelProfile], ps: f64, max_u: f64) ->
             }
         }
     }
-    ProfileTable { binner, coef }
+    ProfileTable::new(binner, coef)
 }
 
 /// Receivers per task of the parallel loop.
@@ -557,8 +557,8 @@ struct NearTable {
 impl NearTable {
     fn new(table: &ProfileTable) -> NearTable {
         let coef: [[Vec<f32>; 3]; 4] =
-            std::array::from_fn(|k| std::array::from_fn(|c| table.coef.iter().map(|row| row.0[4 * k + c]).collect()));
-        NearTable { binner: table.binner, coef, terms: table.terms() }
+            std::array::from_fn(|k| std::array::from_fn(|c| table.rows().iter().map(|row| row.0[4 * k + c]).collect()));
+        NearTable { binner: *table.binner(), coef, terms: table.terms() }
     }
 }
 
@@ -677,7 +677,7 @@ struct Integral {
 
 impl Integral {
     fn new(table: &ProfileTable, max_u: f64) -> Integral {
-        let binner = table.binner;
+        let binner = *table.binner();
         let info = binner.bin_info();
         let bins = info.len();
         let zeros = || vec![0.0; bins];
@@ -698,7 +698,7 @@ impl Integral {
             let bi = info[b].expect("live bins have info");
             let (u0, u1) = binner.quantum_span(bi.quantum);
             let width = u1 - u0;
-            let coef = &table.coef[b].0;
+            let coef = &table.rows()[b].0;
             me.u0[b] = u0;
             me.inv_width[b] = 1.0 / width;
             for c in 0..3 {
