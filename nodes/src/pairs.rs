@@ -1190,7 +1190,7 @@ mod tests {
             let cut = if trial % 2 == 0 { f64::INFINITY } else { (splitmix(&mut state) % 5000) as f64 };
             let binners = [
                 Binner::coarse(scale, cap, cut),
-                Binner::fine(-((trial % 9) as i32), (trial % 6) as u32, 1e6, scale, cap, cut),
+                Binner::fine(-(trial % 9), (trial % 6) as u32, 1e6, scale, cap, cut),
             ];
             for b in binners {
                 for _ in 0..2000 {

@@ -91,7 +91,7 @@ impl Level {
                 ]
             })
             .collect();
-        let red = obj.iter().map(|&p| (p as usize / w + p as usize % w) % 2 == 0).collect();
+        let red = obj.iter().map(|&p| (p as usize / w + p as usize % w).is_multiple_of(2)).collect();
         Level { w, h, obj, neighbours, red }
     }
 
