@@ -242,7 +242,13 @@ fn run(command: Command) -> Result<ExitCode> {
             match action {
                 CacheAction::Stats => {
                     let s = store.stats();
-                    say(format_args!("{}: {} entries, {}\n", cache_dir.display(), s.entries, human(s.bytes)))?;
+                    say(format_args!(
+                        "{}: {} entries and {} fingerprint or leftover files, {}\n",
+                        cache_dir.display(),
+                        s.entries,
+                        s.other_files,
+                        human(s.bytes)
+                    ))?;
                 }
                 CacheAction::Gc { max_size } => {
                     let max = parse_size(&max_size).map_err(|e| anyhow!("--max-size {e}"))?;

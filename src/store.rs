@@ -18,7 +18,9 @@
 //! renamed into place, so readers (and other processes) see either no entry or a whole one.
 //! Every read verifies length and checksum; a bad entry is reported, removed and treated as
 //! missing, so the caller recomputes it. Reads refresh the entry's modification time, which
-//! `gc` uses as last-use time.
+//! `gc` uses as last-use time. `stats` and `gc` cover every file the store writes: entries,
+//! fingerprints, and temporary files a killed writer left (older than ten minutes; they go
+//! first).
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -87,11 +89,18 @@ pub enum Miss {
     Corrupt(String),
 }
 
+/// What the store holds, or what `gc` removed: `bytes` counts every file the store wrote
+/// (entries, fingerprints, temporary files a killed writer left behind).
 #[derive(Debug, Default, Clone, Copy)]
 pub struct Stats {
     pub entries: u64,
+    /// Fingerprints and leftover temporary files.
+    pub other_files: u64,
     pub bytes: u64,
 }
+
+/// A temporary file younger than this may be a write in progress: `gc` leaves it alone.
+const TEMP_GRACE: std::time::Duration = std::time::Duration::from_secs(600);
 
 static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
 
@@ -190,18 +199,30 @@ impl Store {
         serde_json::from_slice(&bytes).ok()
     }
 
-    fn entries(&self) -> Vec<(PathBuf, u64, SystemTime)> {
+    /// Every file the store wrote, with whether it is an entry, its size and its last use
+    /// (modification time; leftover temporary files count as unused since the epoch, so gc
+    /// removes them first). Temporary files younger than [`TEMP_GRACE`] are left out.
+    fn files(&self) -> Vec<(PathBuf, bool, u64, SystemTime)> {
         let mut out = Vec::new();
-        let Ok(shards) = fs::read_dir(self.root.join("objects")) else { return out };
-        for shard in shards.flatten() {
-            let Ok(files) = fs::read_dir(shard.path()) else { continue };
-            for f in files.flatten() {
-                let name = f.file_name();
-                if name.to_string_lossy().starts_with('.') {
-                    continue;
-                }
-                if let Ok(meta) = f.metadata() {
-                    out.push((f.path(), meta.len(), meta.modified().unwrap_or(SystemTime::UNIX_EPOCH)));
+        let now = SystemTime::now();
+        for (top, is_entry) in [("objects", true), ("fingerprints", false)] {
+            let Ok(dirs) = fs::read_dir(self.root.join(top)) else { continue };
+            for dir in dirs.flatten() {
+                let Ok(files) = fs::read_dir(dir.path()) else { continue };
+                for f in files.flatten() {
+                    let Ok(meta) = f.metadata() else { continue };
+                    if !meta.is_file() {
+                        continue;
+                    }
+                    let modified = meta.modified().unwrap_or(SystemTime::UNIX_EPOCH);
+                    if f.file_name().to_string_lossy().starts_with('.') {
+                        let age = now.duration_since(modified).unwrap_or_default();
+                        if age >= TEMP_GRACE {
+                            out.push((f.path(), false, meta.len(), SystemTime::UNIX_EPOCH));
+                        }
+                        continue;
+                    }
+                    out.push((f.path(), is_entry, meta.len(), modified));
                 }
             }
         }
@@ -209,28 +230,41 @@ impl Store {
     }
 
     pub fn stats(&self) -> Stats {
-        let entries = self.entries();
-        Stats { entries: entries.len() as u64, bytes: entries.iter().map(|e| e.1).sum() }
+        let mut stats = Stats::default();
+        for (_, is_entry, size, _) in self.files() {
+            stats.add(is_entry, size);
+        }
+        stats
     }
 
-    /// Remove least recently used entries until the total size is at most `max_bytes`.
-    /// Returns what was removed.
+    /// Remove least recently used files (entries and fingerprints alike, leftover temporary
+    /// files first) until the total size is at most `max_bytes`. Returns what was removed.
     pub fn gc(&self, max_bytes: u64) -> Stats {
-        let mut entries = self.entries();
-        entries.sort_by_key(|e| e.2);
-        let mut total: u64 = entries.iter().map(|e| e.1).sum();
+        let mut files = self.files();
+        files.sort_by_key(|f| f.3);
+        let mut total: u64 = files.iter().map(|f| f.2).sum();
         let mut removed = Stats::default();
-        for (path, size, _) in entries {
+        for (path, is_entry, size, _) in files {
             if total <= max_bytes {
                 break;
             }
             if fs::remove_file(&path).is_ok() {
                 total -= size;
-                removed.entries += 1;
-                removed.bytes += size;
+                removed.add(is_entry, size);
             }
         }
         removed
+    }
+}
+
+impl Stats {
+    fn add(&mut self, is_entry: bool, size: u64) {
+        if is_entry {
+            self.entries += 1;
+        } else {
+            self.other_files += 1;
+        }
+        self.bytes += size;
     }
 }
 

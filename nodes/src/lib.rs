@@ -11,7 +11,7 @@
 //!   analytic (dipole) profiles.
 //! - [`shape`]: depth and normals from a single image (Section 4): bilateral base/detail
 //!   layers, a silhouette dome, known depth.
-//! - [`light`]: downscaling and light detection from a single image ([LMHRG10]).
+//! - [`light`]: downscaling and light detection from a single image (\[LMHRG10\]).
 //! - [`export`]: a fitted material for other renderers (pbrt-v4, Mitsuba 3, Blender, CSV).
 //!
 //! Shared code: [`optics`] (Fresnel, measured materials), [`pairs`] (the pair kernel over all
@@ -20,6 +20,8 @@
 //!
 //! [`register_all`] is the one place that lists every kind; the engine calls it and knows
 //! no kind by name.
+// The module docs are for people working on the nodes: they link to the internals they describe.
+#![allow(rustdoc::private_intra_doc_links)]
 
 use bssrdf_api::Registry;
 

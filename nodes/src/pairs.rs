@@ -481,13 +481,13 @@ impl Binner {
 }
 
 /// The source weights K_j,c over a basis of their own channels: K_j,c = sum_p
-/// coef[c][p] K_j,basis[p], the basis holding as few channels as reproduce all three to
+/// coef\[c\]\[p\] K_j,basis\[p\], the basis holding as few channels as reproduce all three to
 /// [`WEIGHT_BASIS_TOL`]. One light, or lights of one colour, give one basis channel, so a
 /// histogram kernel adds one weight per pair instead of three.
 pub struct WeightBasis {
     /// The channels whose weights span all three.
     pub channels: Vec<usize>,
-    /// coef[c][p]: channel c as a combination of basis channel p.
+    /// coef\[c\]\[p\]: channel c as a combination of basis channel p.
     pub coef: [[f64; 3]; 3],
     /// f32 weights of basis channel p, front and back, in the sources' order and padding.
     pub front: Vec<Vec<f32>>,
@@ -1188,10 +1188,8 @@ mod tests {
             let scale = (splitmix(&mut state) % 1000) as f64 / 7.0;
             let cap = (splitmix(&mut state) % 300) as usize;
             let cut = if trial % 2 == 0 { f64::INFINITY } else { (splitmix(&mut state) % 5000) as f64 };
-            let binners = [
-                Binner::coarse(scale, cap, cut),
-                Binner::fine(-(trial % 9), (trial % 6) as u32, 1e6, scale, cap, cut),
-            ];
+            let binners =
+                [Binner::coarse(scale, cap, cut), Binner::fine(-(trial % 9), (trial % 6) as u32, 1e6, scale, cap, cut)];
             for b in binners {
                 for _ in 0..2000 {
                     let (u, r) = (any_f32(&mut state), any_f32(&mut state));

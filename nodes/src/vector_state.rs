@@ -5,7 +5,7 @@
 //! baseline x86-64 target, which is most of this crate outside the dispatched pair kernels,
 //! carries a false dependency on those halves and runs many times slower: measured on the
 //! dipole fit, its objective evaluations after one Gram product ran 15x slower. So every
-//! faer call goes through [`faer`], which clears the upper halves when it returns.
+//! faer call goes through [`faer()`], which clears the upper halves when it returns.
 
 /// Run `call` (anything that calls faer's kernels) and clear the vector registers' upper
 /// halves afterwards.

@@ -233,3 +233,32 @@ fn sweep_runs_shared_nodes_once_and_tabulates_json_outputs() {
     assert!(s.path("sweep/sweep.md").is_file());
     assert!(s.path("sweep/sum.bias-2__big-times_hundred/big.json").is_file());
 }
+
+#[test]
+fn stats_and_gc_cover_fingerprints_and_leftover_temporary_files() {
+    let s = Scratch::with_graph(DIAMOND);
+    s.session().run(&s.request(&[], &[]), &s.config("out")).unwrap();
+    let root = s.path(".bssrdf-cache");
+    let store = bssrdf::store::Store::open(&root).unwrap();
+    let shard = std::fs::read_dir(root.join("objects")).unwrap().next().unwrap().unwrap().path();
+    // A temporary file a killed writer left an hour ago, and one being written now.
+    let (stale, fresh) = (shard.join(".tmp-stale"), shard.join(".tmp-fresh"));
+    std::fs::write(&stale, vec![0u8; 1000]).unwrap();
+    std::fs::write(&fresh, vec![0u8; 1000]).unwrap();
+    let hour_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+    std::fs::File::options().write(true).open(&stale).unwrap().set_modified(hour_ago).unwrap();
+    let stats = store.stats();
+    assert_eq!(stats.entries, 6);
+    // Six fingerprints and the stale file; the fresh one may be a write in progress.
+    assert_eq!(stats.other_files, 7, "{stats:?}");
+    store.gc(0);
+    let left = store.stats();
+    assert_eq!((left.entries, left.other_files, left.bytes), (0, 0, 0), "{left:?}");
+    assert!(!stale.exists() && fresh.exists());
+    let fingerprints: usize = std::fs::read_dir(root.join("fingerprints"))
+        .unwrap()
+        .flatten()
+        .map(|d| std::fs::read_dir(d.path()).unwrap().count())
+        .sum();
+    assert_eq!(fingerprints, 0);
+}

@@ -14,7 +14,7 @@ use crate::value::DistanceUnit;
 pub enum BasisKind {
     /// m indicator functions of uniform bins over [0, R) (the paper's choice).
     PiecewiseConstant,
-    /// m hat functions centred on m uniform points over [0, R] ([MSY09]).
+    /// m hat functions centred on m uniform points over [0, R] (\[MSY09\]).
     PiecewiseLinear,
     /// m zero-mean gaussians exp(-r^2 / (2 s_h^2)), s_h geometric from R/100 to R.
     Gaussian,

@@ -1,5 +1,5 @@
 //! `gaussian_basis`: m zero-mean gaussians exp(-r^2 / (2 s_h^2)) with s_h geometric from
-//! R/100 to R (inspired by [dLE07]), evaluated at every pair.
+//! R/100 to R (inspired by \[dLE07\]), evaluated at every pair.
 
 use bssrdf_api::{Basis, BasisKind, Node};
 

@@ -1,5 +1,5 @@
 //! `piecewise_linear_basis`: hat functions on m uniform points over [0, R], the
-//! representation of [MSY09] tested in Table 1.
+//! representation of \[MSY09\] tested in Table 1.
 
 use bssrdf_api::{BasisKind, Node};
 

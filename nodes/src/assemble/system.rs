@@ -15,7 +15,7 @@
 //! points only ([`LitPoints`]); the other pairs add zero.
 //!
 //! The projection uses the per-receiver fine histogram (S0 = sum K, S1 = sum K r per bin)
-//! in the same pass: weight[h][k] += a_ih Ft_i/pi S0_ik and the centroid numerator with
+//! in the same pass: weight\[h\]\[k\] += a_ih Ft_i/pi S0_ik and the centroid numerator with
 //! S1, accumulated per worker as a small matrix product over blocks of receivers.
 
 use bssrdf_api::node::Outputs;
@@ -137,7 +137,7 @@ pub(crate) use assembly_node_methods;
 
 /// Values of all m basis functions for LANES pair distances, sources in SIMD lanes.
 pub(crate) trait LaneBasis: Sync {
-    /// `r` in the surface's unit, already clamped to [0, R]; `out[h][l]` = B_h(r[l]).
+    /// `r` in the surface's unit, already clamped to [0, R]; `out[h][l]` = B_h(r\[l\]).
     fn eval(&self, r: &[f64; LANES], out: &mut [[f64; LANES]]);
 }
 
@@ -538,7 +538,7 @@ fn scale_single_channel(acc: &mut ProjAcc, weights: &WeightBasis, m: usize, bins
     }
 }
 
-/// Add a block's outer products to the projection: W[c][h][k] += a_ich S0'_ick for the
+/// Add a block's outer products to the projection: W\[c\]\[h\]\[k\] += a_ich S0'_ick for the
 /// accumulator's channels (the sums over receivers for every channel).
 fn project_block(proj: &mut ProjAcc, s0: &[f64], s1: &[f64], rows: &[f64], count: usize, m: usize, bins: usize) {
     for b in 0..count {

@@ -1,5 +1,5 @@
 //! `detect_lights`: the distant lights of a single image, after Lopez-Moreno et al. 2010
-//! ([LMHRG10]), as Section 4 of the paper applies it.
+//! (\[LMHRG10\]), as Section 4 of the paper applies it.
 //!
 //! 1. The contour O' of the matte, its outward 2-D normals (the gradient of the matte
 //!    blurred by a gaussian, so the pixel staircase does not show), and the luminance a

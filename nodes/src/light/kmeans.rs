@@ -1,7 +1,7 @@
 //! Weighted k-means with k-means++ seeding on 2-D points, deterministic for a seed.
 //!
 //! Light detection clusters the contour normals weighted by how bright the contour is
-//! there ([LMHRG10]); the `kmeans` crate needs a nightly compiler and linfa is far larger
+//! there (\[LMHRG10\]); the `kmeans` crate needs a nightly compiler and linfa is far larger
 //! than these few dozen lines.
 
 use rand::Rng;

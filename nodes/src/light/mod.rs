@@ -2,7 +2,7 @@
 //!
 //! - [`downscale`]: crop to the object and box-filter it to a working size.
 //! - [`detect_lights`]: the number, directions and relative intensities of distant lights
-//!   from the contour and shading of one image ([LMHRG10], Section 4).
+//!   from the contour and shading of one image (\[LMHRG10\], Section 4).
 //!
 //! [`kmeans`] is the seeded weighted k-means++ that light detection clusters the contour with.
 

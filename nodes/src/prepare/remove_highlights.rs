@@ -1,4 +1,4 @@
-//! `remove_highlights`: the usable set I ⊆ O of Section 3.1. Following [KRFB06], the start
+//! `remove_highlights`: the usable set I ⊆ O of Section 3.1. Following \[KRFB06\], the start
 //! of the highlights is the minimum of the derivative of the (smoothed) luminance histogram
 //! of the object; brighter pixels leave I.
 
@@ -68,7 +68,7 @@ pub(crate) struct HighlightSearch {
     pub implausible_share: Option<f64>,
 }
 
-/// The [KRFB06] rule: the start of the highlights is the steepest descent (the minimum of
+/// The \[KRFB06\] rule: the start of the highlights is the steepest descent (the minimum of
 /// the derivative) of the smoothed luminance histogram.
 ///
 /// The histogram spans [min, max] of `lums` in `bins` bins and is padded with empty bins on

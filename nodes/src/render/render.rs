@@ -1009,7 +1009,7 @@ pub(crate) fn render_image(surface: &Surface, irradiance: &Irradiance, profile: 
     render_image_with(surface, irradiance, profile, Accuracy::Fast)
 }
 
-/// [`render_image`] with a choice between the exact all-pairs sum and the far field.
+/// The image of the forward model with a choice between the exact all-pairs sum and the far field.
 pub(crate) fn render_image_with(
     surface: &Surface,
     irradiance: &Irradiance,

@@ -152,7 +152,7 @@ impl<const C: usize> Weighted<C> {
     }
 }
 
-/// The moments sum_k w_c[k] P_l(t_k), l = 0..=degree, of a weighted point set.
+/// The moments sum_k w_c\[k\] P_l(t_k), l = 0..=degree, of a weighted point set.
 ///
 /// The kernels below are plain indexed loops over whole chunks: [`dispatch`] compiles them
 /// for AVX-512 or AVX2, and a closure inside would be compiled without those features.
@@ -199,7 +199,7 @@ fn moments<const C: usize>(points: &Weighted<C>, degree: usize) -> Vec<[f64; C]>
     job.out
 }
 
-/// The series sum_l coef_l[c] P_l(t_j) at every point t_j, per channel.
+/// The series sum_l coef_l\[c\] P_l(t_j) at every point t_j, per channel.
 struct Series<'a> {
     t: &'a [Lanes],
     coef: &'a [[f64; 3]],

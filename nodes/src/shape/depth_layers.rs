@@ -11,7 +11,7 @@
 //! 3. The silhouette's inflation: `q` = h / max h with h the smooth Poisson inflation of
 //!    the matte ([`super::inflation`]): 1 at the deepest point, falling to 0 on the
 //!    silhouette, with no crease along the medial axis.
-//! 4. Bas-relief choice: luminance says "dark is deep" [KRFB06] only up to a reversal of
+//! 4. Bas-relief choice: luminance says "dark is deep" \[KRFB06\] only up to a reversal of
 //!    the whole signal. The reading kept is the one in which the base is brighter inside
 //!    than at the contour (its correlation with `q` is >= 0), which is what global
 //!    convexity asks; otherwise base and detail are negated.
