@@ -1,38 +1,47 @@
-//! The scheduler: runs what a plan's targets need, in parallel, through the cache.
+//! The scheduler: runs what a plan's targets need, in parallel, through the cache, with
+//! early cutoff.
 //!
-//! 1. Keys for every node ([`crate::key`]); the needed set is the targets and everything
-//!    upstream of them.
-//! 2. A needed node whose key is in the cache is `cached`; the rest must run. Cached values
-//!    are loaded only where a running node or a target reads them. A corrupt entry is
-//!    reported, removed, and its node moves to the must-run set (which may pull more
-//!    values in), until the sets are stable.
-//! 3. Must-run nodes run on rayon as soon as their inputs are ready; each result is stored
-//!    in the cache when it is produced. A failing node stops its dependents, not the others:
-//!    each needed node ends `ran`, `cached`, `failed` (its error kept) or `skipped` (a node
-//!    upstream failed), and the targets that were made are returned with the error.
+//! A node's key covers the digests of the values it reads ([`crate::key`]), so it is known
+//! once its inputs are. A coordinator, on a thread of its own, drives every needed node (a
+//! target, or upstream of one) through these steps, sending reads and runs to rayon:
 //!
-//! Warnings are part of a result. A node's own warnings ([`RunContext::warn`]) are stored
-//! in its entry together with those of the nodes upstream of it, by key: a node's warnings
-//! follow from its key as its values do. Each result that is made or read carries its
-//! node's and its upstream nodes' warnings, so every needed node's warnings are known
-//! whether it ran, was loaded, or was neither (a cached node nobody reads, or one removed
-//! by gc: some node downstream of it was loaded). The run's list, [`RunReport::warnings`],
-//! takes each needed node's warnings in topological order; a kind that asks
-//! ([`bssrdf_api::Node::reads_upstream_warnings`]) is given those of its upstream nodes.
+//! 1. **Keyed** as soon as the digest of every value it reads is known: from an upstream
+//!    node that ran in this run, or from the meta section of an upstream entry, read without
+//!    its values ([`Store::meta`]). A keyed node whose entry exists is `cached`: its own
+//!    digests and warnings are then known, and the nodes below it can be keyed in turn. So
+//!    when a node reruns and yields the value it yielded before, everything below it stays
+//!    cached.
+//! 2. A keyed node without an entry **must run**: the values it reads are wanted. A cached
+//!    value is loaded only when a running node or a target reads it. A corrupt entry is
+//!    reported, removed, and its node recomputed; a damaged meta section makes its node run
+//!    before anything below it is keyed.
+//! 3. A node **runs** on rayon once its inputs' values are here; its outputs, their digests
+//!    and its warnings are stored as soon as it is made. A node that returns an error,
+//!    panics or produces an output of another type fails; the nodes that can then never be
+//!    keyed or given their inputs are `skipped`, every other node goes on.
+//!
+//! Warnings are part of a result: a node's own warnings ([`RunContext::warn`]) are in its
+//! entry's meta, so every keyed node's warnings are known whether it ran or not, and the
+//! run's list ([`RunReport::warnings`]) takes each needed node's in topological order. A kind
+//! that asks ([`bssrdf_api::Node::reads_upstream_warnings`]) is given those of all the nodes
+//! upstream of it, which are all keyed before it runs.
+//!
+//! Without a store (`--no-cache`) nothing is looked up, so nothing is digested: nodes carry
+//! their recipe keys ([`crate::key::plan_keys`]) and all run.
 //!
 //! Every decision is recorded as an [`Event`], so tests can assert what ran and in which
 //! order, and `run.json` is built from the same record.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::mpsc::{channel, Sender};
+use std::sync::Arc;
 use std::time::Instant;
 
 use bssrdf_api::{RunContext, Value, Warning};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::key::{plan_keys, Fingerprint, Key};
-use crate::store::{Entry, KeyedWarnings, Miss, Store, StoredOutputs};
+use crate::key::{node_key, plan_keys, plan_prints, value_digest, Fingerprint, Key};
+use crate::store::{Digests, Entry, Meta, Miss, Store, StoredOutputs};
 use crate::validate::Plan;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
@@ -135,7 +144,6 @@ pub struct Target {
 pub struct RunOutput {
     pub report: RunReport,
     pub targets: Vec<Target>,
-    pub keys: Vec<Key>,
 }
 
 impl RunOutput {
@@ -145,29 +153,70 @@ impl RunOutput {
     }
 }
 
-struct Shared<'a> {
+/// Where a needed node is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum State {
+    /// Not keyed: the digest of a value it reads is not known yet.
+    Waiting,
+    /// Keyed, and its entry is in the cache; its values are not loaded.
+    Cached,
+    /// Its entry is being read.
+    Loading,
+    /// It must run, and waits for the values it reads.
+    Queued,
+    Running,
+    /// Its values are here: it ran, or its entry was read.
+    Done,
+    Failed,
+}
+
+/// What a job tells the coordinator.
+enum Message {
+    Loaded {
+        i: usize,
+        seconds: f64,
+        result: Result<Entry, Miss>,
+    },
+    Ran {
+        i: usize,
+        seconds: f64,
+        outcome: Result<(Shelf, Meta), String>,
+        own: Vec<String>,
+        cache_warning: Option<String>,
+    },
+}
+
+struct Coordinator<'a> {
     plan: &'a Plan,
     store: Option<&'a Store>,
-    values: Vec<Mutex<Option<Arc<Made>>>>,
-    remaining: Vec<AtomicUsize>,
-    must_run: Vec<bool>,
-    keys: &'a [Key],
-    prints: &'a [Fingerprint],
-    events: Mutex<Vec<Event>>,
-    seconds: Vec<Mutex<f64>>,
-    errors: Mutex<Vec<String>>,
-    /// The message of each node that failed.
-    failed: Mutex<BTreeMap<usize, String>>,
-    /// Warnings of nodes that failed: in the run's report, in no entry.
-    failed_warnings: Mutex<BTreeMap<usize, Vec<String>>>,
-    cache_warnings: Mutex<Vec<String>>,
+    needed: Vec<bool>,
+    targets: BTreeSet<usize>,
+    /// Kind, version and parameters of every node's key.
+    statics: Vec<Fingerprint>,
+    /// Recipe keys, used instead of content keys when there is no store.
+    recipe: Option<Vec<Key>>,
+    keys: Vec<Option<Key>>,
+    prints: Vec<Option<Fingerprint>>,
+    digests: Vec<Option<Digests>>,
+    /// Each keyed node's own warnings.
+    warnings: Vec<Option<Vec<String>>>,
+    state: Vec<State>,
+    ran: Vec<bool>,
+    /// Whether a running node or a target reads the node's values.
+    wanted: Vec<bool>,
+    values: Vec<Option<Arc<Shelf>>>,
+    seconds: Vec<f64>,
+    events: Vec<Event>,
+    errors: Vec<String>,
+    failed: BTreeMap<usize, String>,
+    cache_warnings: Vec<String>,
+    in_flight: usize,
     overall: Option<ProgressBar>,
     multi: Option<MultiProgress>,
 }
 
 pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
     let started = Instant::now();
-    let (keys, prints) = plan_keys(plan);
     let n = plan.nodes.len();
     let mut needed = vec![false; n];
     let mut stack: Vec<usize> = plan.targets.iter().map(|t| t.0).collect();
@@ -176,251 +225,373 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
             stack.extend(plan.nodes[i].inputs.values().map(|(up, _)| *up));
         }
     }
-    let cached: Vec<bool> = (0..n).map(|i| needed[i] && options.store.is_some_and(|s| s.contains(&keys[i]))).collect();
-    let targets: BTreeSet<usize> = plan.targets.iter().map(|t| t.0).collect();
-    let mut must_run = vec![false; n];
-    let mut broken = vec![false; n];
-    let mut values: Vec<Option<Arc<Made>>> = vec![None; n];
-    let mut events = Vec::new();
-    let mut cache_warnings = Vec::new();
-    let mut load_seconds = vec![0.0; n];
-
-    // A node runs when its value is wanted (a target, or read by a node that runs) and the
-    // cache cannot give it. Decided from the targets upstream, so an entry that gc removed
-    // below a cached node costs nothing. Loading may find corrupt entries, which moves
-    // their nodes to the must-run set and can pull more values in: repeat until stable.
-    loop {
-        let mut demanded = vec![false; n];
-        for &i in plan.order.iter().rev().filter(|&&i| needed[i]) {
-            demanded[i] = targets.contains(&i) || plan.dependents[i].iter().any(|&d| must_run[d]);
-            must_run[i] = demanded[i] && (!cached[i] || broken[i]);
-        }
-        let wanted: Vec<usize> = (0..n).filter(|&i| demanded[i] && !must_run[i] && values[i].is_none()).collect();
-        if wanted.is_empty() {
-            break;
-        }
-        let store = options.store.expect("only cached nodes are loaded");
-        let loaded: Vec<(usize, f64, Result<Entry, Miss>)> = rayon_map(&wanted, |&i| {
-            let t = Instant::now();
-            let r = store.get(&keys[i]);
-            (i, t.elapsed().as_secs_f64(), r)
-        });
-        for (i, secs, result) in loaded {
-            let id = &plan.nodes[i].id;
-            match result {
-                Ok(entry) => {
-                    values[i] = Some(Arc::new(Made::from_entry(keys[i], entry)));
-                    load_seconds[i] = secs;
-                    events.push(Event::Loaded(id.clone()));
-                }
-                Err(Miss::Corrupt(why)) => {
-                    let msg = format!("node `{id}`: {why}; removed it and recomputing");
-                    tracing::warn!("{msg}");
-                    cache_warnings.push(msg);
-                    events.push(Event::Corrupt(id.clone()));
-                    broken[i] = true;
-                }
-                // Removed by a concurrent gc since the check: recompute.
-                Err(Miss::Absent) => broken[i] = true,
-                // Replaced by an older version of bssrdf since the check: recompute.
-                Err(Miss::Outdated) => {
-                    tracing::debug!("node `{id}`: cache entry in an older format; recomputing");
-                    broken[i] = true;
-                }
-            }
-        }
-    }
-
-    let (multi, overall) = progress_bars(options.progress, must_run.iter().filter(|&&m| m).count());
-    let remaining = (0..n)
-        .map(|i| {
-            let ups: BTreeSet<usize> =
-                plan.nodes[i].inputs.values().map(|(up, _)| *up).filter(|&up| must_run[up]).collect();
-            AtomicUsize::new(ups.len())
-        })
-        .collect();
-    let shared = Shared {
+    let (multi, overall) = progress_bars(options.progress);
+    let mut c = Coordinator {
         plan,
         store: options.store,
-        values: values.into_iter().map(Mutex::new).collect(),
-        remaining,
-        must_run: must_run.clone(),
-        keys: &keys,
-        prints: &prints,
-        events: Mutex::new(events),
-        seconds: load_seconds.into_iter().map(Mutex::new).collect(),
-        errors: Mutex::new(Vec::new()),
-        failed: Mutex::new(BTreeMap::new()),
-        failed_warnings: Mutex::new(BTreeMap::new()),
-        cache_warnings: Mutex::new(cache_warnings),
+        needed,
+        targets: plan.targets.iter().map(|t| t.0).collect(),
+        statics: plan_prints(plan),
+        recipe: options.store.is_none().then(|| plan_keys(plan).0),
+        keys: vec![None; n],
+        prints: vec![None; n],
+        digests: vec![None; n],
+        warnings: vec![None; n],
+        state: vec![State::Waiting; n],
+        ran: vec![false; n],
+        wanted: vec![false; n],
+        values: vec![None; n],
+        seconds: vec![0.0; n],
+        events: Vec::new(),
+        errors: Vec::new(),
+        failed: BTreeMap::new(),
+        cache_warnings: Vec::new(),
+        in_flight: 0,
         overall,
         multi,
     };
-    rayon::scope(|scope| {
-        for &i in &plan.order {
-            if must_run[i] && shared.remaining[i].load(Ordering::SeqCst) == 0 {
-                let shared = &shared;
-                scope.spawn(move |s| run_node(s, shared, i));
-            }
-        }
+    // The coordinator blocks while it waits for jobs: on a thread of its own, never on a
+    // rayon worker, so it cannot starve the pool even when `run` is called from one.
+    std::thread::scope(|threads| {
+        threads.spawn(|| rayon::in_place_scope(|scope| c.drive(scope))).join().expect("the coordinator does not panic")
     });
-    if let Some(bar) = &shared.overall {
+    if let Some(bar) = &c.overall {
         bar.finish_and_clear();
     }
-
-    let values: Vec<Option<Arc<Made>>> =
-        shared.values.into_iter().map(|m| m.into_inner().expect("no panics while locked")).collect();
-    // Every result made or read knows the warnings of its node and of those upstream.
-    let mut known = KeyedWarnings::new();
-    for made in values.iter().flatten() {
-        known.extend(made.warned.iter().map(|(k, w)| (*k, w.clone())));
-    }
-    let failed_warnings = shared.failed_warnings.into_inner().expect("no panics while locked");
-    let failed = shared.failed.into_inner().expect("no panics while locked");
-    let status = |i: usize| match (must_run[i], failed.get(&i), values[i].is_some()) {
-        (false, _, _) => Status::Cached,
-        (true, Some(_), _) => Status::Failed,
-        (true, None, true) => Status::Ran,
-        (true, None, false) => Status::Skipped,
-    };
-    let warnings = plan
-        .order
-        .iter()
-        .filter(|&&i| needed[i])
-        .flat_map(|&i| {
-            let messages = known.get(&keys[i]).or_else(|| failed_warnings.get(&i));
-            messages.into_iter().flatten().map(move |m| Warning { node: plan.nodes[i].id.clone(), message: m.clone() })
-        })
-        .collect();
-    let report = RunReport {
-        graph: plan.graph_path.display().to_string(),
-        seconds: started.elapsed().as_secs_f64(),
-        nodes: plan
-            .order
-            .iter()
-            .filter(|&&i| needed[i])
-            .map(|&i| NodeReport {
-                id: plan.nodes[i].id.clone(),
-                kind: plan.nodes[i].kind.kind().to_string(),
-                status: status(i),
-                seconds: *shared.seconds[i].lock().expect("no panics while locked"),
-                key: keys[i].hex(),
-                error: failed.get(&i).cloned(),
-            })
-            .collect(),
-        warnings,
-        events: shared.events.into_inner().expect("no panics while locked"),
-        cache_warnings: shared.cache_warnings.into_inner().expect("no panics while locked"),
-    };
-    let mut errors = shared.errors.into_inner().expect("no panics while locked");
-    let mut out = Vec::new();
-    for (i, port) in &plan.targets {
-        // A target is missing only when its node failed or was skipped: the errors say why.
-        let Some(made) = values[*i].as_ref() else { continue };
-        match made.values.get(port) {
-            Some(v) => {
-                out.push(Target { index: *i, node: plan.nodes[*i].id.clone(), port: port.clone(), value: v.clone() })
-            }
-            None => errors.push(format!(
-                "node `{}` ({}) produced no output `{port}`",
-                plan.nodes[*i].id,
-                plan.nodes[*i].kind.kind()
-            )),
-        }
-    }
-    if !errors.is_empty() {
-        return Err(RunError { messages: errors, report: Box::new(report), targets: out });
-    }
-    Ok(RunOutput { report, targets: out, keys })
+    c.finish(started)
 }
 
-fn run_node<'s>(scope: &rayon::Scope<'s>, shared: &'s Shared<'s>, i: usize) {
-    let plan = shared.plan;
-    let node = &plan.nodes[i];
-    let label = format!("`{}` ({})", node.id, node.kind.kind());
-    shared.events.lock().expect("no panics while locked").push(Event::Started(node.id.clone()));
-    let spinner = shared.multi.as_ref().map(|m| {
-        let bar = m.add(ProgressBar::new_spinner());
-        bar.set_style(ProgressStyle::with_template("  {spinner} {msg} {elapsed}").expect("valid template"));
-        bar.set_message(label.clone());
-        bar.enable_steady_tick(std::time::Duration::from_millis(120));
-        bar
-    });
-    let mut inputs = BTreeMap::new();
-    // The warnings of every node upstream, by key: what each input's result carries.
-    let mut upstream = KeyedWarnings::new();
-    for (port, (up, up_port)) in &node.inputs {
-        let made = shared.values[*up].lock().expect("no panics while locked").clone();
-        if let Some(made) = made {
-            if let Some(v) = made.values.get(up_port) {
-                inputs.insert(port.clone(), v.clone());
+impl<'a> Coordinator<'a> {
+    fn drive<'s>(&mut self, scope: &rayon::Scope<'s>)
+    where
+        'a: 's,
+    {
+        let (tx, rx) = channel::<Message>();
+        for &i in &self.plan.order {
+            if self.needed[i] && self.plan.nodes[i].inputs.is_empty() {
+                self.key(i, scope, &tx);
             }
-            upstream.extend(made.warned.iter().map(|(k, w)| (*k, w.clone())));
+        }
+        while self.in_flight > 0 {
+            let message = rx.recv().expect("a job in flight holds a sender");
+            self.in_flight -= 1;
+            self.handle(message, scope, &tx);
         }
     }
-    let shown: Vec<Warning> = if node.kind.reads_upstream_warnings() {
-        plan.upstream(i)
-            .into_iter()
-            .flat_map(|u| {
-                let messages = upstream.get(&shared.keys[u]).into_iter().flatten();
-                messages.map(move |m| Warning { node: plan.nodes[u].id.clone(), message: m.clone() })
+
+    /// What each input port of node `i` reads, for its key, if every one is known.
+    fn inputs_of(&self, i: usize) -> Option<BTreeMap<String, String>> {
+        self.plan.nodes[i]
+            .inputs
+            .iter()
+            .map(|(port, (up, up_port))| {
+                let read = match &self.recipe {
+                    Some(recipe) => format!("{}.{up_port}", recipe[*up].hex()),
+                    None => self.digests[*up].as_ref()?.get(up_port)?.hex(),
+                };
+                Some((port.clone(), read))
             })
             .collect()
-    } else {
-        Vec::new()
-    };
-    let t = Instant::now();
-    let ctx = RunContext::new(&node.id, &node.params, &inputs).with_upstream_warnings(&shown);
-    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.kind.run(&ctx)));
-    let own = ctx.into_warnings();
-    let secs = t.elapsed().as_secs_f64();
-    if let Some(bar) = spinner {
-        bar.finish_and_clear();
     }
-    *shared.seconds[i].lock().expect("no panics while locked") = secs;
-    let outcome = match result {
-        Ok(Ok(outputs)) => check_outputs(node, outputs),
-        Ok(Err(e)) => Err(format!("node {label}: {e}")),
-        Err(panic) => {
-            let what = panic
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_default();
-            Err(format!("node {label} failed unexpectedly: {what} (this is a bug in the node; please report it)"))
-        }
-    };
-    match outcome {
-        Ok(outputs) => {
-            if let Some(store) = shared.store {
-                if let Err(e) = store.put(&shared.keys[i], &outputs, &own, &upstream) {
-                    let msg = format!("node {label}: could not write its cache entry: {e}");
-                    tracing::warn!("{msg}");
-                    shared.cache_warnings.lock().expect("no panics while locked").push(msg);
-                }
-                let _ = store.save_fingerprint(&plan.graph_path, &node.id, &shared.prints[i]);
-            }
-            tracing::debug!("ran {label} in {secs:.3} s");
-            let made = Made::new(shelve(outputs), upstream, shared.keys[i], own);
-            *shared.values[i].lock().expect("no panics while locked") = Some(Arc::new(made));
-            shared.events.lock().expect("no panics while locked").push(Event::Finished(node.id.clone()));
-            if let Some(bar) = &shared.overall {
-                bar.inc(1);
-            }
-            for &d in &plan.dependents[i] {
-                if shared.must_run[d] && shared.remaining[d].fetch_sub(1, Ordering::SeqCst) == 1 {
-                    scope.spawn(move |s| run_node(s, shared, d));
+
+    /// Key node `i` (its inputs' digests are known) and look it up.
+    fn key<'s>(&mut self, i: usize, scope: &rayon::Scope<'s>, tx: &Sender<Message>)
+    where
+        'a: 's,
+    {
+        let Some(inputs) = self.inputs_of(i) else { return };
+        let (key, print) = node_key(self.plan, i, &self.statics[i], inputs, &self.keys);
+        let key = self.recipe.as_ref().map_or(key, |recipe| recipe[i]);
+        self.keys[i] = Some(key);
+        self.prints[i] = Some(print);
+        let Some(store) = self.store else { return self.must_run(i, scope, tx) };
+        match store.meta(&key) {
+            Ok(meta) => {
+                self.state[i] = State::Cached;
+                self.learn(i, meta, scope, tx);
+                if self.wanted[i] || self.targets.contains(&i) {
+                    self.want(i, scope, tx);
                 }
             }
-        }
-        Err(msg) => {
-            shared.events.lock().expect("no panics while locked").push(Event::Failed(node.id.clone()));
-            shared.failed.lock().expect("no panics while locked").insert(i, msg.clone());
-            shared.errors.lock().expect("no panics while locked").push(msg);
-            if !own.is_empty() {
-                shared.failed_warnings.lock().expect("no panics while locked").insert(i, own);
+            Err(miss) => {
+                self.note_miss(i, &miss);
+                self.must_run(i, scope, tx)
             }
         }
+    }
+
+    /// Node `i`'s digests and warnings are known: key the nodes below it that can be now.
+    fn learn<'s>(&mut self, i: usize, meta: Meta, scope: &rayon::Scope<'s>, tx: &Sender<Message>)
+    where
+        'a: 's,
+    {
+        let first = self.digests[i].is_none();
+        self.digests[i] = Some(meta.digests);
+        self.warnings[i] = Some(meta.warnings);
+        if !first {
+            return;
+        }
+        for &d in &self.plan.dependents[i] {
+            if self.needed[d] && self.keys[d].is_none() {
+                self.key(d, scope, tx);
+            }
+        }
+    }
+
+    fn note_miss(&mut self, i: usize, miss: &Miss) {
+        let id = &self.plan.nodes[i].id;
+        match miss {
+            Miss::Corrupt(why) => {
+                let msg = format!("node `{id}`: {why}; removed it and recomputing");
+                tracing::warn!("{msg}");
+                self.cache_warnings.push(msg);
+                self.events.push(Event::Corrupt(id.clone()));
+            }
+            Miss::Outdated => tracing::debug!("node `{id}`: cache entry in an older format; recomputing"),
+            Miss::Absent => {}
+        }
+    }
+
+    /// Node `i` is keyed and must run: want what it reads, and start it when all is here.
+    fn must_run<'s>(&mut self, i: usize, scope: &rayon::Scope<'s>, tx: &Sender<Message>)
+    where
+        'a: 's,
+    {
+        self.state[i] = State::Queued;
+        let ups: Vec<usize> = self.plan.nodes[i].inputs.values().map(|(up, _)| *up).collect();
+        for up in ups {
+            self.want(up, scope, tx);
+        }
+        self.start_if_ready(i, scope, tx);
+    }
+
+    /// Some node reads `i`'s values: load them if they are only in the cache.
+    fn want<'s>(&mut self, i: usize, scope: &rayon::Scope<'s>, tx: &Sender<Message>)
+    where
+        'a: 's,
+    {
+        self.wanted[i] = true;
+        if self.state[i] != State::Cached {
+            return;
+        }
+        self.state[i] = State::Loading;
+        let store = self.store.expect("only cached nodes are loaded");
+        let key = self.keys[i].expect("a cached node is keyed");
+        let tx = tx.clone();
+        self.in_flight += 1;
+        scope.spawn(move |_| {
+            let t = Instant::now();
+            let result = store.get(&key);
+            let _ = tx.send(Message::Loaded { i, seconds: t.elapsed().as_secs_f64(), result });
+        });
+    }
+
+    fn start_if_ready<'s>(&mut self, i: usize, scope: &rayon::Scope<'s>, tx: &Sender<Message>)
+    where
+        'a: 's,
+    {
+        if self.state[i] != State::Queued {
+            return;
+        }
+        let node = &self.plan.nodes[i];
+        let mut inputs = BTreeMap::new();
+        for (port, (up, up_port)) in &node.inputs {
+            let Some(values) = &self.values[*up] else { return };
+            if let Some(v) = values.get(up_port) {
+                inputs.insert(port.clone(), v.clone());
+            }
+        }
+        let shown: Vec<Warning> = if node.kind.reads_upstream_warnings() {
+            let plan = self.plan;
+            let warnings = &self.warnings;
+            plan.upstream(i)
+                .into_iter()
+                .flat_map(|u| {
+                    let messages = warnings[u].iter().flatten();
+                    messages.map(move |m| Warning { node: plan.nodes[u].id.clone(), message: m.clone() })
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        self.state[i] = State::Running;
+        self.events.push(Event::Started(node.id.clone()));
+        if let Some(bar) = &self.overall {
+            bar.inc_length(1);
+        }
+        let spinner = self.multi.as_ref().map(|m| {
+            let bar = m.add(ProgressBar::new_spinner());
+            bar.set_style(ProgressStyle::with_template("  {spinner} {msg} {elapsed}").expect("valid template"));
+            bar.set_message(format!("`{}` ({})", node.id, node.kind.kind()));
+            bar.enable_steady_tick(std::time::Duration::from_millis(120));
+            bar
+        });
+        let (store, key, print, graph) =
+            (self.store, self.keys[i].expect("keyed"), self.prints[i].clone(), &self.plan.graph_path);
+        let tx = tx.clone();
+        self.in_flight += 1;
+        scope.spawn(move |_| {
+            let t = Instant::now();
+            let ctx = RunContext::new(&node.id, &node.params, &inputs).with_upstream_warnings(&shown);
+            let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.kind.run(&ctx)));
+            let own = ctx.into_warnings();
+            let seconds = t.elapsed().as_secs_f64();
+            if let Some(bar) = spinner {
+                bar.finish_and_clear();
+            }
+            let label = format!("`{}` ({})", node.id, node.kind.kind());
+            let outcome = match result {
+                Ok(Ok(outputs)) => check_outputs(node, outputs),
+                Ok(Err(e)) => Err(format!("node {label}: {e}")),
+                Err(panic) => {
+                    let what = panic
+                        .downcast_ref::<String>()
+                        .cloned()
+                        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                        .unwrap_or_default();
+                    Err(format!(
+                        "node {label} failed unexpectedly: {what} (this is a bug in the node; please report it)"
+                    ))
+                }
+            };
+            let mut cache_warning = None;
+            let outcome = outcome.map(|outputs| {
+                // Digests only where something can be looked up by them.
+                let digests = match store {
+                    Some(_) => outputs.iter().map(|(port, v)| (port.clone(), value_digest(v))).collect(),
+                    None => Digests::new(),
+                };
+                let meta = Meta { digests, warnings: own.clone() };
+                if let Some(store) = store {
+                    if let Err(e) = store.put(&key, &outputs, &meta) {
+                        let msg = format!("node {label}: could not write its cache entry: {e}");
+                        tracing::warn!("{msg}");
+                        cache_warning = Some(msg);
+                    }
+                    if let Some(print) = &print {
+                        let _ = store.save_fingerprint(graph, &node.id, print);
+                    }
+                }
+                tracing::debug!("ran {label} in {seconds:.3} s");
+                (shelve(outputs), meta)
+            });
+            let _ = tx.send(Message::Ran { i, seconds, outcome, own, cache_warning });
+        });
+    }
+
+    fn handle<'s>(&mut self, message: Message, scope: &rayon::Scope<'s>, tx: &Sender<Message>)
+    where
+        'a: 's,
+    {
+        match message {
+            Message::Loaded { i, seconds, result: Ok(entry) } => {
+                self.seconds[i] = seconds;
+                self.events.push(Event::Loaded(self.plan.nodes[i].id.clone()));
+                self.values[i] = Some(Arc::new(shelve(entry.outputs)));
+                self.state[i] = State::Done;
+                self.wake_readers(i, scope, tx);
+            }
+            Message::Loaded { i, result: Err(miss), .. } => {
+                // Damaged, or removed by a concurrent gc since its meta was read: recompute.
+                self.note_miss(i, &miss);
+                self.must_run(i, scope, tx);
+            }
+            Message::Ran { i, seconds, outcome, own, cache_warning } => {
+                self.seconds[i] = seconds;
+                self.cache_warnings.extend(cache_warning);
+                let id = self.plan.nodes[i].id.clone();
+                match outcome {
+                    Ok((values, meta)) => {
+                        self.events.push(Event::Finished(id));
+                        if let Some(bar) = &self.overall {
+                            bar.inc(1);
+                        }
+                        self.values[i] = Some(Arc::new(values));
+                        self.state[i] = State::Done;
+                        self.ran[i] = true;
+                        self.learn(i, meta, scope, tx);
+                        self.wake_readers(i, scope, tx);
+                    }
+                    Err(msg) => {
+                        self.events.push(Event::Failed(id));
+                        self.state[i] = State::Failed;
+                        self.warnings[i] = Some(own);
+                        self.failed.insert(i, msg.clone());
+                        self.errors.push(msg);
+                    }
+                }
+            }
+        }
+    }
+
+    /// `i`'s values are here: start the nodes waiting for them.
+    fn wake_readers<'s>(&mut self, i: usize, scope: &rayon::Scope<'s>, tx: &Sender<Message>)
+    where
+        'a: 's,
+    {
+        for &d in &self.plan.dependents[i] {
+            self.start_if_ready(d, scope, tx);
+        }
+    }
+
+    fn finish(self, started: Instant) -> Result<RunOutput, RunError> {
+        let plan = self.plan;
+        let needed: Vec<usize> = plan.order.iter().copied().filter(|&i| self.needed[i]).collect();
+        let status = |i: usize| match self.state[i] {
+            State::Failed => Status::Failed,
+            State::Done if self.ran[i] => Status::Ran,
+            State::Done | State::Cached => Status::Cached,
+            // Never keyed, or never given its inputs: something upstream failed.
+            State::Waiting | State::Queued | State::Loading | State::Running => Status::Skipped,
+        };
+        let warnings = needed
+            .iter()
+            .flat_map(|&i| {
+                let messages = self.warnings[i].iter().flatten();
+                messages.map(move |m| Warning { node: plan.nodes[i].id.clone(), message: m.clone() })
+            })
+            .collect();
+        let report = RunReport {
+            graph: plan.graph_path.display().to_string(),
+            seconds: started.elapsed().as_secs_f64(),
+            nodes: needed
+                .iter()
+                .map(|&i| NodeReport {
+                    id: plan.nodes[i].id.clone(),
+                    kind: plan.nodes[i].kind.kind().to_string(),
+                    status: status(i),
+                    seconds: self.seconds[i],
+                    key: self.keys[i].map(|k| k.hex()).unwrap_or_default(),
+                    error: self.failed.get(&i).cloned(),
+                })
+                .collect(),
+            warnings,
+            events: self.events,
+            cache_warnings: self.cache_warnings,
+        };
+        let mut errors = self.errors;
+        let mut out = Vec::new();
+        for (i, port) in &plan.targets {
+            // A target is missing only when its node failed or was skipped: the errors say why.
+            let Some(values) = self.values[*i].as_ref() else { continue };
+            match values.get(port) {
+                Some(v) => out.push(Target {
+                    index: *i,
+                    node: plan.nodes[*i].id.clone(),
+                    port: port.clone(),
+                    value: v.clone(),
+                }),
+                None => errors.push(format!(
+                    "node `{}` ({}) produced no output `{port}`",
+                    plan.nodes[*i].id,
+                    plan.nodes[*i].kind.kind()
+                )),
+            }
+        }
+        if !errors.is_empty() {
+            return Err(RunError { messages: errors, report: Box::new(report), targets: out });
+        }
+        Ok(RunOutput { report, targets: out })
     }
 }
 
@@ -452,12 +623,13 @@ fn check_outputs(node: &crate::validate::PlanNode, outputs: StoredOutputs) -> Re
     Ok(outputs)
 }
 
-fn progress_bars(enabled: bool, count: usize) -> (Option<MultiProgress>, Option<ProgressBar>) {
-    if !enabled || count == 0 {
+fn progress_bars(enabled: bool) -> (Option<MultiProgress>, Option<ProgressBar>) {
+    if !enabled {
         return (None, None);
     }
     let multi = MultiProgress::with_draw_target(ProgressDrawTarget::stderr());
-    let bar = multi.add(ProgressBar::new(count as u64));
+    // Its length grows as nodes are found to need running.
+    let bar = multi.add(ProgressBar::new(0));
     bar.set_style(ProgressStyle::with_template("{bar:30} {pos}/{len} nodes {elapsed}").expect("valid template"));
     (Some(multi), Some(bar))
 }
@@ -465,32 +637,6 @@ fn progress_bars(enabled: bool, count: usize) -> (Option<MultiProgress>, Option<
 /// Output values by port, shared without copying between the nodes that read them.
 type Shelf = BTreeMap<String, Arc<Value>>;
 
-/// A node's result, made or read from the cache.
-struct Made {
-    values: Shelf,
-    /// The warnings of the node and of the nodes upstream of it, by key (only those that
-    /// reported any).
-    warned: KeyedWarnings,
-}
-
-impl Made {
-    fn new(values: Shelf, mut upstream: KeyedWarnings, key: Key, own: Vec<String>) -> Made {
-        if !own.is_empty() {
-            upstream.insert(key, own);
-        }
-        Made { values, warned: upstream }
-    }
-
-    fn from_entry(key: Key, entry: Entry) -> Made {
-        Made::new(shelve(entry.outputs), entry.upstream, key, entry.warnings)
-    }
-}
-
 fn shelve(outputs: StoredOutputs) -> Shelf {
     outputs.into_iter().map(|(k, v)| (k, Arc::new(v))).collect()
-}
-
-fn rayon_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync + Send) -> Vec<R> {
-    use rayon::prelude::*;
-    items.par_iter().map(f).collect()
 }

@@ -1,8 +1,14 @@
-//! `bssrdf explain`: for each needed node, whether it would run or come from the cache, and
-//! why, compared with the fingerprint of its last run (cargo's `[DIRTY]` style).
+//! `bssrdf explain`: for each node, whether it would run or come from the cache, and why,
+//! compared with the fingerprint of its last run (cargo's `[DIRTY]` style).
+//!
+//! A key covers the values a node reads (early cutoff, [`crate::key`]), and the value of a
+//! node that must rerun is not known before it runs: a node below one is `[MAYBE]`, rerun
+//! only if that upstream node's new value differs from the old.
 
-use crate::key::{plan_keys, Fingerprint};
-use crate::store::{EntryState, Store};
+use std::collections::BTreeMap;
+
+use crate::key::{node_key, plan_prints, Fingerprint};
+use crate::store::{Digests, EntryState, Miss, Store};
 use crate::validate::Plan;
 
 #[derive(Clone, Debug, PartialEq)]
@@ -10,42 +16,78 @@ pub struct Verdict {
     pub id: String,
     pub kind: String,
     pub fresh: bool,
+    /// Not fresh only because a node upstream must rerun: it reruns if that node's value
+    /// changes (the reasons name the nodes).
+    pub maybe: bool,
     /// Human-readable reasons (empty when fresh).
     pub reasons: Vec<String>,
 }
 
 pub fn explain(plan: &Plan, store: Option<&Store>) -> Vec<Verdict> {
-    let (keys, prints) = plan_keys(plan);
-    let mut dirty = vec![false; plan.nodes.len()];
+    let statics = plan_prints(plan);
+    let n = plan.nodes.len();
+    let mut keys = vec![None; n];
+    let mut digests: Vec<Option<Digests>> = vec![None; n];
+    let mut dirty = vec![false; n];
     let mut out = Vec::new();
     for &i in &plan.order {
         let node = &plan.nodes[i];
-        let fresh = store.is_some_and(|s| s.contains(&keys[i]));
-        let mut reasons = Vec::new();
-        if !fresh {
+        let verdict = |fresh, maybe, reasons| Verdict {
+            id: node.id.clone(),
+            kind: node.kind.kind().to_string(),
+            fresh,
+            maybe,
+            reasons,
+        };
+        let Some(store) = store else {
             dirty[i] = true;
-            match store {
-                None => reasons.push("the cache is off (--no-cache)".to_string()),
-                Some(s) => match s.load_fingerprint(&plan.graph_path, &node.id) {
-                    None => reasons.push("never run with this cache".to_string()),
-                    Some(old) => reasons.extend(differences(&old, &prints[i], plan, i, &dirty)),
-                },
+            out.push(verdict(false, false, vec!["the cache is off (--no-cache)".to_string()]));
+            continue;
+        };
+        let reads: Option<BTreeMap<String, String>> = node
+            .inputs
+            .iter()
+            .map(|(port, (up, up_port))| Some((port.clone(), digests[*up].as_ref()?.get(up_port)?.hex())))
+            .collect();
+        let Some(reads) = reads else {
+            dirty[i] = true;
+            let mut ups: Vec<&str> =
+                node.inputs.values().filter(|(up, _)| dirty[*up]).map(|(up, _)| plan.nodes[*up].id.as_str()).collect();
+            ups.dedup();
+            let names = ups.iter().map(|u| format!("`{u}`")).collect::<Vec<_>>().join(", ");
+            out.push(verdict(false, true, vec![format!("reruns only if the value of {names} changes")]));
+            continue;
+        };
+        let (key, print) = node_key(plan, i, &statics[i], reads, &keys);
+        keys[i] = Some(key);
+        match store.meta(&key) {
+            Ok(meta) => {
+                digests[i] = Some(meta.digests);
+                out.push(verdict(true, false, Vec::new()));
             }
-            if reasons.is_empty() {
-                reasons.push(match store.map(|s| s.state(&keys[i])) {
-                    Some(EntryState::Outdated) => {
-                        "its cache entry is in an older format (written by an older bssrdf)".to_string()
-                    }
-                    _ => "its cache entry is missing (removed by gc or never written)".to_string(),
-                });
+            Err(miss) => {
+                dirty[i] = true;
+                let mut reasons = match store.load_fingerprint(&plan.graph_path, &node.id) {
+                    None => vec!["never run with this cache".to_string()],
+                    Some(old) => differences(&old, &print, plan, i),
+                };
+                if reasons.is_empty() {
+                    reasons.push(match (miss, store.state(&key)) {
+                        (_, EntryState::Outdated) => {
+                            "its cache entry is in an older format (written by an older bssrdf)".to_string()
+                        }
+                        (Miss::Corrupt(why), _) => format!("{why}; removed it"),
+                        _ => "its cache entry is missing (removed by gc or never written)".to_string(),
+                    });
+                }
+                out.push(verdict(false, false, reasons));
             }
         }
-        out.push(Verdict { id: node.id.clone(), kind: node.kind.kind().to_string(), fresh, reasons });
     }
     out
 }
 
-fn differences(old: &Fingerprint, new: &Fingerprint, plan: &Plan, i: usize, dirty: &[bool]) -> Vec<String> {
+fn differences(old: &Fingerprint, new: &Fingerprint, plan: &Plan, i: usize) -> Vec<String> {
     let mut r = Vec::new();
     if old.kind != new.kind {
         r.push(format!("kind changed: {} -> {}", old.kind, new.kind));
@@ -68,11 +110,7 @@ fn differences(old: &Fingerprint, new: &Fingerprint, plan: &Plan, i: usize, dirt
         if old.inputs.get(port) != Some(up) {
             let (upstream, _) = &plan.nodes[i].inputs[port];
             let up_id = &plan.nodes[*upstream].id;
-            if dirty[*upstream] {
-                r.push(format!("input `{port}` changed: upstream `{up_id}` is dirty"));
-            } else {
-                r.push(format!("input `{port}` changed: now connected to a different result of `{up_id}`"));
-            }
+            r.push(format!("input `{port}` changed: `{up_id}` now gives it a different value"));
         }
     }
     for port in old.inputs.keys().filter(|p| !new.inputs.contains_key(*p)) {
@@ -84,13 +122,16 @@ fn differences(old: &Fingerprint, new: &Fingerprint, plan: &Plan, i: usize, dirt
     r
 }
 
-/// Print verdicts as `[FRESH] id (kind)` / `[DIRTY] id (kind): reason; reason`.
+/// Print verdicts as `[FRESH] id (kind)` / `[DIRTY] id (kind): reason; reason` /
+/// `[MAYBE] id (kind): reruns only if ...`.
 pub fn format(verdicts: &[Verdict]) -> String {
     verdicts
         .iter()
         .map(|v| {
             if v.fresh {
                 format!("[FRESH] {} ({})", v.id, v.kind)
+            } else if v.maybe {
+                format!("[MAYBE] {} ({}): {}", v.id, v.kind, v.reasons.join("; "))
             } else {
                 format!("[DIRTY] {} ({}): {}", v.id, v.kind, v.reasons.join("; "))
             }

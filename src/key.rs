@@ -4,11 +4,12 @@
 //!
 //! | enters the key | why |
 //! | --- | --- |
+//! | the key scheme and [`VALUE_FORMAT`], the version of the values' encoding | an entry written by code that encodes values differently must not decode as another value |
 //! | the kind's name | two kinds with equal parameters compute different things |
 //! | the kind's code version | bumped when a kind's output changes for the same inputs |
 //! | every parameter, defaults included, in canonical RON sorted by name | a changed default changes the result as surely as a changed graph |
 //! | for a `path` parameter, the blake3 of the file's bytes (of every file, by relative name, for a folder) instead of the path | moving or touching a file must not rerun anything; editing it must |
-//! | for each connected input port, sorted: the port's name, the upstream node's key and output port | a node reruns exactly when something upstream reran with a different result key |
+//! | for each connected input port, sorted: the port's name and the **digest of the value** it reads ([`value_digest`]) | a node reruns exactly when a value it reads changed: when an upstream node reruns and yields the same value, everything below it stays cached (early cutoff) |
 //! | only for a kind that reads upstream warnings (`Node::reads_upstream_warnings`, e.g. `save_report`): its own id, then the id and key of every upstream node in topological order | the warnings it is shown name their nodes, and so may its output; the messages follow from the upstream keys, the ids and their order do not |
 //!
 //! What does **not** enter: the node's id (renaming a node keeps its cache; except for the
@@ -16,14 +17,27 @@
 //! of nodes in the file, and which other nodes exist. Keys are therefore shared across
 //! graphs and sweep variants: a node common to several variants runs once.
 //!
-//! A key names a computation, not its encoding on disk: the format of cache entries (the
-//! values and warnings they hold) is versioned in the entry's header, not here. An entry in
-//! an older format is a miss and is recomputed under the same key (see [`crate::store`]).
+//! Because a key needs the values upstream, it is known only once they are: the scheduler
+//! keys a node when its inputs have run or their digests have been read from their entries
+//! (see [`crate::execute`]). [`plan_keys`] gives the *recipe* keys, which stand for the input
+//! values by the recipe keys upstream instead: known before anything runs, used when there
+//! is no cache (`--no-cache`: nothing to look up, so nothing to digest).
+//!
+//! A key names a computation, not the layout of an entry on disk: that is versioned in the
+//! entry's header. An entry in an older layout is a miss and is recomputed under the same key
+//! (see [`crate::store`]).
 
 use std::fmt;
 use std::path::Path;
 
+use bssrdf_api::Value;
+
 use crate::validate::Plan;
+
+/// The version of the values' encoding (postcard over `bssrdf_api::Value`, whose enum
+/// variants it numbers by position): bump it when a value type is added, removed, reordered
+/// or changes shape.
+pub const VALUE_FORMAT: u32 = 1;
 
 /// A 32-byte blake3 digest identifying one node run.
 #[derive(Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
@@ -48,7 +62,7 @@ pub struct Fingerprint {
     pub version: u32,
     /// Parameter name -> canonical RON (for paths: `file:<hash>`).
     pub params: std::collections::BTreeMap<String, String>,
-    /// Input port -> `upstream key hex.port`.
+    /// Input port -> the hex digest of the value it reads (recipe keys: `upstream key hex.port`).
     pub inputs: std::collections::BTreeMap<String, String>,
     /// For a kind that reads upstream warnings: its own id, then `id=key hex` of every
     /// upstream node in topological order. Empty for every other kind.
@@ -57,50 +71,102 @@ pub struct Fingerprint {
     pub key: String,
 }
 
-/// Compute the key of every node of the plan, in topological order.
+/// The parts of every node's key that are known before anything runs: kind, version and
+/// parameters (files hashed); inputs, ids and key left empty.
+pub fn plan_prints(plan: &Plan) -> Vec<Fingerprint> {
+    plan.nodes
+        .iter()
+        .map(|node| {
+            let mut params = std::collections::BTreeMap::new();
+            for (name, value) in &node.params.values {
+                let text = if node.path_params.contains(name) {
+                    match value {
+                        ron::Value::String(s) if !s.is_empty() => format!("file:{}", content_hash(Path::new(s))),
+                        _ => "file:none".to_string(),
+                    }
+                } else {
+                    ron::to_string(value).unwrap_or_default()
+                };
+                params.insert(name.clone(), text);
+            }
+            Fingerprint {
+                kind: node.kind.kind().to_string(),
+                version: node.kind.version(),
+                params,
+                inputs: Default::default(),
+                ids: Vec::new(),
+                key: String::new(),
+            }
+        })
+        .collect()
+}
+
+/// The key of node `i` from its static print ([`plan_prints`]), what each input port reads
+/// (a value digest, or for recipe keys the upstream key and port) and the keys of the nodes
+/// upstream (read only for a kind that reads upstream warnings).
+pub fn node_key(
+    plan: &Plan,
+    i: usize,
+    print: &Fingerprint,
+    inputs: std::collections::BTreeMap<String, String>,
+    keys: &[Option<Key>],
+) -> (Key, Fingerprint) {
+    let node = &plan.nodes[i];
+    let ids = if node.kind.reads_upstream_warnings() {
+        std::iter::once(node.id.clone())
+            .chain(plan.upstream(i).into_iter().map(|u| {
+                let key = keys[u].map(|k| k.hex()).unwrap_or_default();
+                format!("{}={key}", plan.nodes[u].id)
+            }))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let mut print = Fingerprint { inputs, ids, ..print.clone() };
+    let key = key_of(&print);
+    print.key = key.hex();
+    (key, print)
+}
+
+/// The recipe key of every node of the plan, in topological order (see the module doc).
 pub fn plan_keys(plan: &Plan) -> (Vec<Key>, Vec<Fingerprint>) {
+    let statics = plan_prints(plan);
     let n = plan.nodes.len();
-    let mut keys = vec![Key([0; 32]); n];
+    let mut keys: Vec<Option<Key>> = vec![None; n];
     let mut prints: Vec<Option<Fingerprint>> = vec![None; n];
     for &i in &plan.order {
-        let node = &plan.nodes[i];
-        let mut params = std::collections::BTreeMap::new();
-        for (name, value) in &node.params.values {
-            let text = if node.path_params.contains(name) {
-                match value {
-                    ron::Value::String(s) if !s.is_empty() => format!("file:{}", content_hash(Path::new(s))),
-                    _ => "file:none".to_string(),
-                }
-            } else {
-                ron::to_string(value).unwrap_or_default()
-            };
-            params.insert(name.clone(), text);
-        }
-        let inputs = node
+        let inputs = plan.nodes[i]
             .inputs
             .iter()
-            .map(|(port, (up, up_port))| (port.clone(), format!("{}.{up_port}", keys[*up].hex())))
+            .map(|(port, (up, up_port))| {
+                (port.clone(), format!("{}.{up_port}", keys[*up].expect("upstream keyed first").hex()))
+            })
             .collect();
-        let ids = if node.kind.reads_upstream_warnings() {
-            std::iter::once(node.id.clone())
-                .chain(plan.upstream(i).into_iter().map(|u| format!("{}={}", plan.nodes[u].id, keys[u].hex())))
-                .collect()
-        } else {
-            Vec::new()
-        };
-        let mut print = Fingerprint {
-            kind: node.kind.kind().to_string(),
-            version: node.kind.version(),
-            params,
-            inputs,
-            ids,
-            key: String::new(),
-        };
-        keys[i] = key_of(&print);
-        print.key = keys[i].hex();
+        let (key, print) = node_key(plan, i, &statics[i], inputs, &keys);
+        keys[i] = Some(key);
         prints[i] = Some(print);
     }
-    (keys, prints.into_iter().map(|p| p.expect("every node is in the order")).collect())
+    (
+        keys.into_iter().map(|k| k.expect("every node is in the order")).collect(),
+        prints.into_iter().map(|p| p.expect("every node is in the order")).collect(),
+    )
+}
+
+/// The digest of a value: blake3 of its encoding, under [`VALUE_FORMAT`].
+pub fn value_digest(value: &Value) -> Key {
+    let mut h = blake3::Hasher::new();
+    h.update(b"bssrdf-value");
+    h.update(&VALUE_FORMAT.to_le_bytes());
+    match postcard::to_stdvec(value) {
+        Ok(bytes) => {
+            h.update(&bytes);
+        }
+        // Never seen; a digest no other value has keeps everything downstream a miss.
+        Err(e) => {
+            h.update(format!("unencodable {e} {:?}", std::time::SystemTime::now()).as_bytes());
+        }
+    }
+    Key(*h.finalize().as_bytes())
 }
 
 fn key_of(print: &Fingerprint) -> Key {
@@ -110,7 +176,8 @@ fn key_of(print: &Fingerprint) -> Key {
         h.update(&(bytes.len() as u64).to_le_bytes());
         h.update(bytes);
     };
-    field(b"bssrdf-key-1");
+    field(b"bssrdf-key-2");
+    field(&VALUE_FORMAT.to_le_bytes());
     field(print.kind.as_bytes());
     field(&print.version.to_le_bytes());
     for (name, value) in &print.params {

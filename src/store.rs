@@ -1,18 +1,19 @@
 //! The on-disk, content-addressed cache of node results.
 //!
 //! Layout under the cache folder:
-//! - `objects/ab/abcdef...`: one entry per key: an 8-byte magic naming the entry format,
-//!   the payload length (u64 LE), the payload's blake3, then the payload: the postcard
-//!   encoding of an [`Entry`], the node's output values **and its warnings** (its own, and
-//!   those of the nodes upstream of it by key), because warnings are part of a node's
-//!   result.
+//! - `objects/ab/abcdef...`: one entry per key: an 8-byte magic naming the entry format;
+//!   then two sections, each its length (u64 LE), its blake3 and its bytes: the [`Meta`]
+//!   (postcard): the digest of each output value by port **and the node's warnings**, which
+//!   are part of its result; the scheduler reads it alone, without the values, to key the
+//!   nodes downstream and to list the warnings. Then the payload: the output values.
 //! - `fingerprints/<graph hash>/<node id>.json`: what each node's key was made of at its
 //!   last run, so `explain` can say why a node is dirty.
 //!
 //! The entry format is versioned in the header, not in the key (a key names a computation,
-//! see [`crate::key`]): the magic is `BSSRDFC2` for the current format; `BSSRDFC1` entries
-//! (values only, no warnings) are [`EntryState::Outdated`]: a miss, recomputed under the same
-//! key, the new entry replacing the old. Any other header is damage.
+//! see [`crate::key`]): the magic is `BSSRDFC3` for the current format; `BSSRDFC1` entries
+//! (values only) and `BSSRDFC2` ones (no digests) are [`EntryState::Outdated`]: a miss,
+//! recomputed under the same key, the new entry replacing the old. Any other header is
+//! damage.
 //!
 //! Invariants: every write goes to a unique temporary file in the same folder and is
 //! renamed into place, so readers (and other processes) see either no entry or a whole one.
@@ -34,35 +35,33 @@ use bssrdf_api::Value;
 use crate::key::{Fingerprint, Key};
 
 /// The magic of the current entry format.
-const MAGIC: &[u8; 8] = b"BSSRDFC2";
+const MAGIC: &[u8; 8] = b"BSSRDFC3";
 /// The magics of older entry formats, which this version does not read.
-const OLD_MAGICS: [&[u8; 8]; 1] = [b"BSSRDFC1"];
-const HEADER: usize = 8 + 8 + 32;
+const OLD_MAGICS: [&[u8; 8]; 2] = [b"BSSRDFC1", b"BSSRDFC2"];
+/// A section's length and checksum.
+const SECTION_HEADER: usize = 8 + 32;
+
+/// The digest of each output value of a node run, by port ([`crate::key::value_digest`]).
+pub type Digests = BTreeMap<String, Key>;
 
 /// Output values of one node run, by port.
 pub type StoredOutputs = BTreeMap<String, Value>;
 
-/// Warnings of nodes, by node key: each node's messages in the order it reported them.
-/// Keys, not ids, because an entry is shared by every node, in any graph, with its key.
-pub type KeyedWarnings = BTreeMap<Key, Vec<String>>;
-
-/// One node's cached result.
-#[derive(Clone, Debug, Default, PartialEq, serde::Deserialize)]
-pub struct Entry {
-    pub outputs: StoredOutputs,
-    /// The node's own warnings.
+/// What an entry says of its node besides the values: read alone, without the values, to
+/// key the nodes downstream and to list the node's warnings.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Meta {
+    /// The digest of each output value, by port.
+    pub digests: Digests,
+    /// The node's own warnings, in the order it reported them.
     pub warnings: Vec<String>,
-    /// The warnings of the nodes upstream of it that reported any, so that a cached result
-    /// also gives those of upstream entries that were not read (or were removed by gc).
-    pub upstream: KeyedWarnings,
 }
 
-/// [`Entry`] borrowed, for writing; the same fields in the same order.
-#[derive(serde::Serialize)]
-struct EntryRef<'a> {
-    outputs: &'a StoredOutputs,
-    warnings: &'a [String],
-    upstream: &'a KeyedWarnings,
+/// One node's cached result.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Entry {
+    pub outputs: StoredOutputs,
+    pub meta: Meta,
 }
 
 /// Whether the store holds a usable entry for a key.
@@ -145,42 +144,76 @@ impl Store {
             Ok(b) => b,
             Err(_) => return Err(Miss::Absent),
         };
-        match decode(&bytes) {
-            Ok(v) => {
-                // Last-use time for gc; failing to touch is harmless.
-                if let Ok(f) = fs::File::options().append(true).open(&path) {
-                    let _ = f.set_modified(SystemTime::now());
-                }
-                Ok(v)
+        let decoded = decode_meta(&bytes).and_then(|(meta, rest)| {
+            let (payload, rest) = section(rest, "payload")?;
+            if !rest.is_empty() {
+                return Err(Bad::Damaged(format!("has {} bytes after its payload", rest.len())));
             }
+            let outputs = postcard::from_bytes(payload).map_err(|e| Bad::Damaged(format!("does not decode ({e})")))?;
+            Ok(Entry { outputs, meta })
+        });
+        let entry = self.verdict(&path, decoded)?;
+        touch(&path);
+        Ok(entry)
+    }
+
+    /// An entry's [`Meta`], read and verified without its payload: what keys the nodes
+    /// downstream. The payload is verified when [`Store::get`] reads it. Reading it is a use:
+    /// it refreshes the entry for gc, since the results downstream need it to be keyed.
+    pub fn meta(&self, key: &Key) -> Result<Meta, Miss> {
+        let path = self.entry_path(key);
+        let mut file = fs::File::open(&path).map_err(|_| Miss::Absent)?;
+        // The magic and the first section's header, then that section.
+        let mut head = vec![0u8; 8 + SECTION_HEADER];
+        let mut got = 0;
+        while got < head.len() {
+            match file.read(&mut head[got..]) {
+                Ok(0) => break,
+                Ok(k) => got += k,
+                Err(_) => return Err(Miss::Absent),
+            }
+        }
+        head.truncate(got);
+        let want = if head.len() == 8 + SECTION_HEADER && &head[..8] == MAGIC {
+            u64::from_le_bytes(head[8..16].try_into().expect("8 bytes")).min(1 << 24) as usize
+        } else {
+            0
+        };
+        let mut body = vec![0u8; want];
+        let read = file.read_exact(&mut body).map(|_| body.len()).unwrap_or(0);
+        head.extend_from_slice(&body[..read]);
+        let meta = self.verdict(&path, decode_meta(&head).map(|(m, _)| m))?;
+        touch(&path);
+        Ok(meta)
+    }
+
+    /// A decoded entry part, or the miss it is; a damaged entry is removed.
+    fn verdict<T>(&self, path: &Path, decoded: Result<T, Bad>) -> Result<T, Miss> {
+        match decoded {
+            Ok(v) => Ok(v),
             Err(Bad::Outdated) => Err(Miss::Outdated),
             Err(Bad::Damaged(why)) => {
-                let _ = fs::remove_file(&path);
+                let _ = fs::remove_file(path);
                 Err(Miss::Corrupt(format!("cache entry {} {why}", path.display())))
             }
         }
     }
 
-    /// Store an entry atomically: a node's outputs, its own warnings and those of the nodes
-    /// upstream of it. An existing current-format entry for the key is left as it is; an
-    /// older one is replaced.
-    pub fn put(
-        &self,
-        key: &Key,
-        outputs: &StoredOutputs,
-        warnings: &[String],
-        upstream: &KeyedWarnings,
-    ) -> std::io::Result<()> {
+    /// Store an entry atomically: a node's outputs, their digests and its warnings. An
+    /// existing current-format entry for the key is left as it is; an older one is replaced.
+    pub fn put(&self, key: &Key, outputs: &StoredOutputs, meta: &Meta) -> std::io::Result<()> {
         if self.contains(key) {
             return Ok(());
         }
-        let entry = EntryRef { outputs, warnings, upstream };
-        let payload = postcard::to_stdvec(&entry).map_err(std::io::Error::other)?;
-        let mut bytes = Vec::with_capacity(HEADER + payload.len());
+        let digest_bytes = postcard::to_stdvec(meta).map_err(std::io::Error::other)?;
+        let payload = postcard::to_stdvec(outputs).map_err(std::io::Error::other)?;
+        let mut bytes = Vec::with_capacity(8 + 2 * SECTION_HEADER + digest_bytes.len() + payload.len());
         bytes.extend_from_slice(MAGIC);
-        bytes.extend_from_slice(&(payload.len() as u64).to_le_bytes());
-        bytes.extend_from_slice(blake3::hash(&payload).as_bytes());
-        bytes.extend_from_slice(&payload);
+        for part in [&digest_bytes, &payload] {
+            bytes.extend_from_slice(&(part.len() as u64).to_le_bytes());
+            bytes.extend_from_slice(blake3::hash(part).as_bytes());
+            bytes.extend_from_slice(part);
+        }
         write_atomic(&self.entry_path(key), &bytes)
     }
 
@@ -274,25 +307,43 @@ enum Bad {
     Damaged(String),
 }
 
-fn decode(bytes: &[u8]) -> Result<Entry, Bad> {
+/// Last-use time for gc; failing to touch is harmless.
+fn touch(path: &Path) {
+    if let Ok(f) = fs::File::options().append(true).open(path) {
+        let _ = f.set_modified(SystemTime::now());
+    }
+}
+
+/// The magic and the meta section of an entry's bytes: the meta and the bytes after.
+fn decode_meta(bytes: &[u8]) -> Result<(Meta, &[u8]), Bad> {
     if bytes.len() >= 8 && OLD_MAGICS.iter().any(|m| &bytes[..8] == *m) {
         return Err(Bad::Outdated);
     }
-    if bytes.len() < HEADER || &bytes[..8] != MAGIC {
+    if bytes.len() < 8 || &bytes[..8] != MAGIC {
         return Err(Bad::Damaged("has no valid header (truncated or not a cache entry)".into()));
     }
-    let len = u64::from_le_bytes(bytes[8..16].try_into().expect("8 bytes")) as usize;
-    let payload = &bytes[HEADER..];
-    if payload.len() != len {
-        return Err(Bad::Damaged(format!("is truncated: {} of {len} payload bytes", payload.len())));
-    }
-    if blake3::hash(payload).as_bytes() != &bytes[16..48] {
-        return Err(Bad::Damaged("fails its checksum (damaged)".into()));
-    }
-    postcard::from_bytes(payload).map_err(|e| Bad::Damaged(format!("does not decode ({e})")))
+    let (meta, rest) = section(&bytes[8..], "digests and warnings")?;
+    let meta = postcard::from_bytes(meta).map_err(|e| Bad::Damaged(format!("has undecodable digests ({e})")))?;
+    Ok((meta, rest))
 }
 
-/// Write `bytes` to `path` through a unique temporary file in the same folder and a rename.
+/// One length-prefixed, checksummed section: its bytes and the bytes after it.
+fn section<'a>(bytes: &'a [u8], what: &str) -> Result<(&'a [u8], &'a [u8]), Bad> {
+    if bytes.len() < SECTION_HEADER {
+        return Err(Bad::Damaged(format!("is truncated before its {what}")));
+    }
+    let len = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes"));
+    let body = &bytes[SECTION_HEADER..];
+    if (body.len() as u64) < len {
+        return Err(Bad::Damaged(format!("is truncated: {} of {len} bytes of its {what}", body.len())));
+    }
+    let (body, rest) = body.split_at(len as usize);
+    if blake3::hash(body).as_bytes() != &bytes[8..SECTION_HEADER] {
+        return Err(Bad::Damaged(format!("fails the checksum of its {what} (damaged)")));
+    }
+    Ok((body, rest))
+}
+
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = path.parent().unwrap_or(Path::new("."));
     fs::create_dir_all(dir)?;

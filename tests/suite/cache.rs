@@ -175,24 +175,67 @@ fn no_cache_runs_everything_and_stores_nothing() {
 fn gc_removes_least_recently_used_entries_first() {
     let s = Scratch::with_graph(DIAMOND);
     let session = s.session();
-    session.run(&s.request(&[], &[]), &s.config("out")).unwrap();
+    let first = session.run(&s.request(&[], &[]), &s.config("out")).unwrap();
     let store = bssrdf::store::Store::open(s.path(".bssrdf-cache")).unwrap();
-    let before = store.stats();
-    assert_eq!(before.entries, 6);
-    std::thread::sleep(std::time::Duration::from_millis(20));
-    // A second run reads (and so refreshes) the two savers' entries only.
-    session.run(&s.request(&[], &[]), &s.config("out")).unwrap();
-    let sizes: Vec<u64> = entry_files(store.root()).iter().map(|p| std::fs::metadata(p).unwrap().len()).collect();
-    let keep: u64 = {
-        let mut v = sizes.clone();
-        v.sort();
-        v.iter().rev().take(2).sum()
-    };
+    assert_eq!(store.stats().entries, 6);
+    // Every entry but the two savers' was last used an hour ago.
+    let savers: Vec<String> =
+        first.report.nodes.iter().filter(|n| n.id.starts_with("save_")).map(|n| n.key.clone()).collect();
+    let hour_ago = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+    let mut keep = 0;
+    for path in entry_files(store.root()) {
+        if savers.iter().any(|k| path.ends_with(k)) {
+            keep += std::fs::metadata(&path).unwrap().len();
+        } else {
+            std::fs::File::options().write(true).open(&path).unwrap().set_modified(hour_ago).unwrap();
+        }
+    }
+    // Fingerprints were written with the entries: age them too, so only the savers are recent.
+    for dir in std::fs::read_dir(store.root().join("fingerprints")).unwrap().flatten() {
+        for f in std::fs::read_dir(dir.path()).unwrap().flatten() {
+            std::fs::File::options().write(true).open(f.path()).unwrap().set_modified(hour_ago).unwrap();
+        }
+    }
     store.gc(keep);
     let after = store.stats();
-    assert!(after.entries <= 2 && after.bytes <= keep);
+    assert_eq!((after.entries, after.bytes), (2, keep), "{after:?}");
+    // The nodes upstream rerun to key the savers, give the same values, and the savers' kept
+    // entries serve them.
     let run = session.run(&s.request(&[], &[]), &s.config("out")).unwrap();
-    assert!(EventLog::of(&run.report).ran().is_empty(), "the recently used savers survived gc");
+    let log = EventLog::of(&run.report);
+    assert_eq!(log.ran(), set(&["a", "b", "sum", "big"]));
+    assert_eq!(log.cached(), set(&["save_sum", "save_big"]));
+}
+
+#[test]
+fn a_rerun_that_gives_the_same_value_leaves_everything_below_it_cached() {
+    let s = Scratch::with_graph(DIAMOND);
+    let session = s.session();
+    session.run(&s.request(&[], &[]), &s.config("out1")).unwrap();
+    // `count` does not change what `add` computes: `sum` reruns, and its value is the same.
+    let tweaked = session.run(&s.request(&["sum.count=3"], &[]), &s.config("out2")).unwrap();
+    let log = EventLog::of(&tweaked.report);
+    assert_eq!(log.ran(), set(&["sum"]), "only the node whose parameter changed reruns");
+    assert_eq!(log.cached(), set(&["a", "b", "big", "save_sum", "save_big"]));
+    let statuses: Vec<(String, String)> = tweaked
+        .report
+        .nodes
+        .iter()
+        .map(|n| (n.id.clone(), serde_json::to_value(n.status).unwrap().as_str().unwrap().to_string()))
+        .collect();
+    assert!(statuses.contains(&("sum".into(), "ran".into())) && statuses.contains(&("big".into(), "cached".into())));
+    assert_eq!(read(&s.path("out1/big.json")), read(&s.path("out2/big.json")));
+    // `explain` says, before a run, that what is below a changed node reruns only if its
+    // value changes.
+    let request = s.request(&["sum.count=4"], &[]);
+    let plan = session.plan(&request).unwrap();
+    let store = session.open_store(&request, &s.config("out3")).unwrap();
+    let text = bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref()));
+    assert!(text.contains("[DIRTY] sum (add): parameter `count` changed: 3 -> 4"), "{text}");
+    assert!(text.contains("[MAYBE] big (times_ten): reruns only if the value of `sum` changes"), "{text}");
+    // A change that does change the value reruns everything below.
+    let changed = session.run(&s.request(&["sum.bias=1"], &[]), &s.config("out4")).unwrap();
+    assert_eq!(EventLog::of(&changed.report).ran(), set(&["sum", "big", "save_sum", "save_big"]));
 }
 
 #[test]
@@ -206,7 +249,7 @@ fn explain_names_the_changed_parameter_and_the_dirty_upstream() {
     let text = bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref()));
     assert!(text.contains("[FRESH] a (number)"), "{text}");
     assert!(text.contains("[DIRTY] sum (add): parameter `bias` changed: 0.0 -> 2.0"), "{text}");
-    assert!(text.contains("[DIRTY] big (times_ten): input `x` changed: upstream `sum` is dirty"), "{text}");
+    assert!(text.contains("[MAYBE] big (times_ten): reruns only if the value of `sum` changes"), "{text}");
 }
 
 #[test]

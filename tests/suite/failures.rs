@@ -77,8 +77,10 @@ fn a_failed_branch_reruns_after_the_fix_and_the_other_comes_from_the_cache() {
     assert!(session.run(&s.request(&[], &[]), &config).is_err());
     let fixed = session.run(&s.request(&["bad.how=\"none\""], &[]), &config).unwrap();
     let ids = |st| fixed.report.ids_with(st);
-    assert_eq!(ids(Status::Ran), ["bad", "after", "save_bad"].map(String::from).into());
-    assert_eq!(ids(Status::Cached), ["x", "good", "save_good"].map(String::from).into());
+    // Passed on, `bad`'s value is `x`'s: `after` then computes what `good` did, and is
+    // served by its entry (a key names the values read, not the node).
+    assert_eq!(ids(Status::Ran), ["bad", "save_bad"].map(String::from).into());
+    assert_eq!(ids(Status::Cached), ["x", "after", "good", "save_good"].map(String::from).into());
     assert!(s.path("out/bad.json").is_file());
 }
 

@@ -83,17 +83,17 @@ fn a_warning_is_listed_and_shown_downstream_whether_its_node_ran_or_was_cached()
 }
 
 #[test]
-fn the_warnings_of_a_node_whose_entry_is_gone_come_with_the_results_downstream() {
+fn a_node_whose_entry_is_gone_reruns_to_key_its_readers_and_warns_again() {
     let s = Scratch::with_graph(CHAIN);
     let session = s.session();
     let first = session.run(&s.request(&[], &[]), &s.config("out1")).unwrap();
-    // As gc would: `doubt`'s own entry is removed.
+    // As gc would: `doubt`'s own entry is removed. Its value's digest keys the nodes below.
     std::fs::remove_file(entry_of(&s, &key_of(&first.report, "doubt"))).unwrap();
     let cached = session.run(&s.request(&[], &[]), &s.config("out2")).unwrap();
-    assert!(EventLog::of(&cached.report).ran().is_empty(), "nothing reads `doubt`: it does not rerun");
+    assert_eq!(EventLog::of(&cached.report).ran(), ["doubt".to_string()].into(), "the same value: the rest is cached");
     assert_eq!(listed(&s, "out2"), one("doubt"));
-    // `big` reruns and reads `sum` from the cache; `list` reruns: both learn of `doubt`'s
-    // warning from `sum`'s entry.
+    // `big` reruns and reads `sum` from the cache; `list` reruns and shows `doubt`'s warning,
+    // which `doubt`'s entry holds.
     let swapped = session.run(&s.request(&[], &["big=times_hundred"]), &s.config("out3")).unwrap();
     assert_eq!(
         EventLog::of(&swapped.report).ran(),
@@ -173,13 +173,14 @@ fn entries_of_the_older_format_are_misses_recomputed_and_replaced() {
     let plan = session.plan(&request).unwrap();
     let store = session.open_store(&request, &s.config("out2")).unwrap();
     let text = bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref()));
-    assert!(text.contains("[DIRTY] doubt (doubtful): its cache entry is in an older format"), "{text}");
+    assert!(text.contains("[DIRTY] a (number): its cache entry is in an older format"), "{text}");
+    assert!(text.contains("[MAYBE] doubt (doubtful): reruns only if the value of `a` changes"), "{text}");
     let rerun = session.run(&request, &s.config("out2")).unwrap();
     let log = EventLog::of(&rerun.report);
     assert_eq!(log.ran().len(), 8, "every entry is outdated: {:?}", log.ran());
     assert!(log.corrupt().is_empty() && rerun.report.cache_warnings.is_empty(), "outdated is not damaged");
     assert_eq!(listed(&s, "out2"), one("doubt"));
-    assert!(entries(&s).iter().all(|p| read(p).starts_with(b"BSSRDFC2")), "the entries are replaced");
+    assert!(entries(&s).iter().all(|p| read(p).starts_with(b"BSSRDFC3")), "the entries are replaced");
     let again = session.run(&request, &s.config("out3")).unwrap();
     assert!(EventLog::of(&again.report).ran().is_empty());
     assert_eq!(listed(&s, "out3"), one("doubt"));
