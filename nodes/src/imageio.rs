@@ -7,6 +7,10 @@
 //! Grids are row-major with row 0 at the top, which is also the storage order of every
 //! format here, so no flipping happens anywhere.
 
+/// The version of image and matte reading and writing, tone mapping: composed into the version of every kind that runs this code;
+/// bump it when a change here changes any result.
+pub const VERSION: u32 = 1;
+
 use std::io::{BufReader, Cursor};
 use std::path::Path;
 

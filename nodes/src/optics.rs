@@ -1,5 +1,9 @@
 //! Shared optics: Fresnel transmittance and the measured materials of Jensen et al. 2001.
 
+/// The version of Fresnel terms, the dipole and the measured materials: composed into the version of every kind that runs this code;
+/// bump it when a change here changes any result.
+pub const VERSION: u32 = 1;
+
 use bssrdf_api::DipoleParams;
 
 /// Unpolarised Fresnel transmittance from air (index 1) into a medium of relative index

@@ -29,6 +29,10 @@
 //!
 //! The module never looks at a node's ports or parameters: callers validate inputs first.
 
+/// The version of the pair kernel, its binning and the source weights: composed into the version of every kind that runs this code;
+/// bump it when a change here changes any result.
+pub const VERSION: u32 = 1;
+
 use bssrdf_api::{Grid, Irradiance, NodeError, Surface};
 
 /// Sources per chunk of the inner loop.

@@ -4,6 +4,10 @@
 //! and encoded with [`crate::imageio::encode_png_rgb8`]. The font is embedded so that plots
 //! look the same on every machine and need no system font.
 
+/// The version of profile plots: composed into the version of every kind that runs this code;
+/// bump it when a change here changes any result.
+pub const VERSION: u32 = 1;
+
 use std::ops::Range;
 use std::sync::OnceLock;
 

@@ -163,6 +163,25 @@ impl<'a> RunContext<'a> {
 /// The values a node produced, by output port name.
 pub type Outputs = BTreeMap<String, Value>;
 
+/// A kind's version from its own number and the versions of the shared code it runs (FNV-1a
+/// over their little-endian bytes): a change of any of them changes the result.
+pub const fn compose_version(own: u32, shared: &[u32]) -> u32 {
+    let mut h: u32 = 0x811c_9dc5;
+    let mut k = 0;
+    while k <= shared.len() {
+        let v = if k == 0 { own } else { shared[k - 1] };
+        let bytes = v.to_le_bytes();
+        let mut b = 0;
+        while b < 4 {
+            h ^= bytes[b] as u32;
+            h = h.wrapping_mul(0x0100_0193);
+            b += 1;
+        }
+        k += 1;
+    }
+    h
+}
+
 /// A node kind. Implementations are stateless: everything a run depends on comes in
 /// through parameters and inputs, which is what makes the cache key sound.
 pub trait Node: Send + Sync + 'static {
@@ -171,6 +190,8 @@ pub trait Node: Send + Sync + 'static {
     /// One paragraph: what the node computes, and which assumptions it makes.
     fn doc(&self) -> &'static str;
     /// Bumped whenever the outputs or the warnings for the same inputs and parameters change.
+    /// A kind that runs shared code composes that code's own version constants into it
+    /// ([`compose_version`]), so changing the shared code changes every such kind's version.
     fn version(&self) -> u32;
     fn inputs(&self) -> Vec<PortSpec>;
     fn outputs(&self) -> Vec<PortSpec>;

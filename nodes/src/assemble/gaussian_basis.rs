@@ -99,7 +99,7 @@ impl Node for GaussianBasis {
     }
 
     fn version(&self) -> u32 {
-        3
+        bssrdf_api::compose_version(3, &[crate::pairs::VERSION, crate::assemble::system::VERSION])
     }
 
     assembly_node_methods!(BasisKind::Gaussian, GaussianLanes::new);

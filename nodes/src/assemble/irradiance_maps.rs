@@ -1,6 +1,10 @@
 //! `irradiance_maps`: the front and back irradiance maps E and E_b of Eq. 2 for distant
 //! lights, with the Fresnel transmittance on entry, and the exit transmittance of Eq. 1.
 
+/// This kind's version, with that of the shared code it runs; other kinds that call its
+/// functions compose it into theirs.
+pub const VERSION: u32 = bssrdf_api::compose_version(1, &[crate::optics::VERSION, crate::pairs::VERSION]);
+
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{
     Grid, Irradiance, LightSet, Node, NodeError, ParamSpec, Params, PortSpec, RunContext, Scalar, Surface, Value,
@@ -105,7 +109,7 @@ impl Node for IrradianceMaps {
     }
 
     fn version(&self) -> u32 {
-        1
+        VERSION
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

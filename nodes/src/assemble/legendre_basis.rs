@@ -60,7 +60,7 @@ impl Node for LegendreBasis {
     }
 
     fn version(&self) -> u32 {
-        3
+        bssrdf_api::compose_version(3, &[crate::pairs::VERSION, crate::assemble::system::VERSION])
     }
 
     assembly_node_methods!(BasisKind::Legendre, LegendreLanes::new);

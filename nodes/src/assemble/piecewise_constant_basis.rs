@@ -23,7 +23,16 @@ impl Node for PiecewiseConstantBasis {
     }
 
     fn version(&self) -> u32 {
-        4
+        bssrdf_api::compose_version(
+            4,
+            &[
+                crate::pairs::VERSION,
+                crate::assemble::system::VERSION,
+                crate::optics::VERSION,
+                crate::assemble::irradiance_maps::VERSION,
+                crate::render::render::VERSION,
+            ],
+        )
     }
 
     assembly_node_methods!(BasisKind::PiecewiseConstant, |_| NoLanes);

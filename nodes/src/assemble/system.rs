@@ -18,6 +18,10 @@
 //! in the same pass: weight\[h\]\[k\] += a_ih Ft_i/pi S0_ik and the centroid numerator with
 //! S1, accumulated per worker as a small matrix product over blocks of receivers.
 
+/// The version of basis assembly: rows, projection and the least-squares system: composed into the version of every kind that runs this code;
+/// bump it when a change here changes any result.
+pub const VERSION: u32 = 1;
+
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{
     Basis, BasisKind, ChannelSystem, ImageValue, Irradiance, KernelProjection, LinearSystem, MaskValue, Matrix,

@@ -473,7 +473,7 @@ impl Node for ExportMaterial {
     }
 
     fn version(&self) -> u32 {
-        3
+        bssrdf_api::compose_version(3, &[crate::optics::VERSION, crate::pairs::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

@@ -78,7 +78,7 @@ impl Node for DipoleFit {
     fn version(&self) -> u32 {
         // 8: a system without projection and a coefficient on its search bound are warnings;
         // 9: a poor fit is one too.
-        9
+        bssrdf_api::compose_version(9, &[crate::optics::VERSION, crate::solve::normal::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

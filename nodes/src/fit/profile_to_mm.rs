@@ -37,7 +37,7 @@ impl Node for ProfileToMm {
     }
 
     fn version(&self) -> u32 {
-        2
+        bssrdf_api::compose_version(2, &[crate::optics::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

@@ -37,7 +37,7 @@ impl Node for ScaleProfile {
     }
 
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::optics::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

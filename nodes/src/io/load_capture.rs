@@ -212,7 +212,7 @@ impl Node for LoadCapture {
     }
     fn version(&self) -> u32 {
         // 2: an 8-bit image is a warning of the result.
-        2
+        bssrdf_api::compose_version(2, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![]

@@ -29,7 +29,7 @@ impl Node for LoadDepth {
          (`Y`, `Z`, ...). Values are used as stored; NaN or infinite pixels are an error."
     }
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![]

@@ -33,7 +33,7 @@ impl Node for LoadImage {
     }
     fn version(&self) -> u32 {
         // 2: 8-bit input is a warning of the result.
-        2
+        bssrdf_api::compose_version(2, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![]

@@ -55,7 +55,7 @@ impl Node for LoadMatte {
          inverted), is an error."
     }
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![PortSpec::optional("image", ValueType::Image, "the image the matte belongs to, to check its size")]

@@ -36,7 +36,7 @@ impl Node for LoadNormals {
          as stored (not renormalised); NaN or infinite pixels are an error."
     }
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![]

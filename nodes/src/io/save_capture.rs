@@ -111,7 +111,7 @@ impl Node for SaveCapture {
     }
     fn version(&self) -> u32 {
         // 2: what it replaces or assumes is a warning of the result.
-        2
+        bssrdf_api::compose_version(2, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![

@@ -64,7 +64,7 @@ impl Node for SaveImage {
          sRGB-encoded and quantised to 8 bits."
     }
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![PortSpec::input("image", ValueType::Image, "linear RGB radiance")]

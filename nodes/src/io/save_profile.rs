@@ -150,7 +150,7 @@ impl Node for SaveProfile {
     }
     fn version(&self) -> u32 {
         // 3: a log plot drawn linear is a warning of the result.
-        3
+        bssrdf_api::compose_version(3, &[crate::plot::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![PortSpec::input("profile", ValueType::Profile, "the profile to save")]

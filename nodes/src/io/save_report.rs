@@ -1183,7 +1183,10 @@ impl Node for SaveReport {
     }
     fn version(&self) -> u32 {
         // The sphere renders are `sphere_radiosity`'s output: a new version of it is a new report.
-        REPORT_VERSION * 1000 + sphere_radiosity::VERSION
+        bssrdf_api::compose_version(
+            REPORT_VERSION,
+            &[sphere_radiosity::VERSION, crate::render::render::VERSION, crate::plot::VERSION, crate::imageio::VERSION],
+        )
     }
     fn reads_upstream_warnings(&self) -> bool {
         true

@@ -70,7 +70,7 @@ impl Node for SaveSurface {
          the mask)."
     }
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![PortSpec::input("surface", ValueType::Surface, "the surface to save")]

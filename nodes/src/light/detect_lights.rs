@@ -914,7 +914,10 @@ impl Node for DetectLights {
          photograph."
     }
     fn version(&self) -> u32 {
-        3
+        bssrdf_api::compose_version(
+            3,
+            &[crate::shape::inflation::VERSION, crate::shape::VERSION, crate::imageio::VERSION],
+        )
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![

@@ -169,7 +169,7 @@ impl Node for CleanMatte {
 
     fn version(&self) -> u32 {
         // 2: the changes are warnings of the result.
-        2
+        bssrdf_api::compose_version(2, &[crate::shape::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

@@ -499,7 +499,7 @@ impl Node for AnalyticSurface {
     }
 
     fn version(&self) -> u32 {
-        2
+        bssrdf_api::compose_version(2, &[crate::pairs::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

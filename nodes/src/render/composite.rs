@@ -28,7 +28,7 @@ impl Node for Composite {
     }
 
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::pairs::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

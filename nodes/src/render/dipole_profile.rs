@@ -93,7 +93,10 @@ impl Node for DipoleProfile {
     }
 
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(
+            1,
+            &[crate::optics::VERSION, crate::pairs::VERSION, crate::assemble::irradiance_maps::VERSION],
+        )
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

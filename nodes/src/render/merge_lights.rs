@@ -17,7 +17,7 @@ impl Node for MergeLights {
     }
 
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::pairs::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

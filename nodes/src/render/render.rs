@@ -38,6 +38,18 @@
 //! Every receiver's sum is made by one thread, in a fixed order, so both paths are
 //! deterministic.
 
+/// This kind's version, with that of the shared code it runs; other kinds that call its
+/// functions compose it into theirs.
+pub const VERSION: u32 = bssrdf_api::compose_version(
+    3,
+    &[
+        crate::pairs::VERSION,
+        crate::assemble::system::VERSION,
+        crate::optics::VERSION,
+        crate::assemble::irradiance_maps::VERSION,
+    ],
+);
+
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{
     ChannelProfile, DistanceUnit, Grid, Image, Irradiance, Node, NodeError, ParamSpec, Params, PortSpec, Profile,
@@ -1066,7 +1078,7 @@ impl Node for Render {
     }
 
     fn version(&self) -> u32 {
-        3
+        VERSION
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

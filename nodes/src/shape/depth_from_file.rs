@@ -97,7 +97,7 @@ impl Node for DepthFromFile {
     }
 
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::shape::VERSION, crate::pairs::VERSION, crate::imageio::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

@@ -26,6 +26,10 @@
 //! the fine one near the outline, the V-cycle is not an exact symmetric operator; the
 //! flexible (Polak-Ribiere) form of conjugate gradients tolerates that.
 
+/// The version of the Poisson inflation of a matte and its normals: composed into the version of every kind that runs this code;
+/// bump it when a change here changes any result.
+pub const VERSION: u32 = 1;
+
 use bssrdf_api::Mask;
 
 /// The coarsest level has at most about this many object pixels; it is solved by plain

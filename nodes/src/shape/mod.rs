@@ -14,6 +14,10 @@
 //! the paper's geometry conventions: an orthographic view, contour pixels on z = 0 (for the
 //! estimators), and a back surface that mirrors the front through z = 0.
 
+/// The version of the shared depth and normal helpers (gradients, normals from depth): composed into the version of every kind that runs this code;
+/// bump it when a change here changes any result.
+pub const VERSION: u32 = 1;
+
 use bssrdf_api::{Grid, Image, Mask, NodeError, NormalMap, Params, Registry, ScalarMap};
 
 pub mod bilateral;

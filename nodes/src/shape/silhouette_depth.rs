@@ -63,7 +63,7 @@ impl Node for SilhouetteDepth {
     }
 
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::shape::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

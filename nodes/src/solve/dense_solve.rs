@@ -305,7 +305,7 @@ impl Node for DenseSolve {
     }
 
     fn version(&self) -> u32 {
-        2
+        bssrdf_api::compose_version(2, &[crate::solve::normal::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {

@@ -6,6 +6,10 @@
 //! A solver only supplies the per-channel solve; [`solve_system`] does the rest, so that the
 //! solvers report the same quantities in the same format and can be swapped in a graph.
 
+/// The version of column dropping, the normal equations, Cholesky and condition numbers: composed into the version of every kind that runs this code;
+/// bump it when a change here changes any result.
+pub const VERSION: u32 = 1;
+
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{ChannelProfile, LinearSystem, Matrix, NodeError, PortSpec, Profile, Record, Value, ValueType};
 use faer::linalg::matmul::matmul;

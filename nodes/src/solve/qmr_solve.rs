@@ -241,7 +241,7 @@ impl Node for QmrSolve {
     }
 
     fn version(&self) -> u32 {
-        1
+        bssrdf_api::compose_version(1, &[crate::solve::normal::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
