@@ -206,25 +206,72 @@ pub fn content_hash(path: &Path) -> String {
     h.finalize().to_hex().to_string()
 }
 
+/// Folders nested deeper than this inside a hashed folder are not descended into.
+const MAX_FOLDER_DEPTH: usize = 16;
+
 fn hash_into(path: &Path, rel: &Path, h: &mut blake3::Hasher) {
-    if path.is_dir() {
+    hash_entry(path, rel, h, 0)
+}
+
+/// One entry of a hashed path. The path given (depth 0) is followed if it is a link; inside a
+/// folder, a link to a folder is hashed by its target's name and not followed (a link to `.`
+/// would loop), a link to a file is read through, and anything that is not a regular file or
+/// folder (a FIFO, a socket, a device) is hashed by its name only, never opened: reading it
+/// could block for ever. Files are hashed as they are read, in constant memory.
+fn hash_entry(path: &Path, rel: &Path, h: &mut blake3::Hasher, depth: usize) {
+    let name = rel.to_string_lossy();
+    let own = if depth == 0 { std::fs::metadata(path) } else { std::fs::symlink_metadata(path) };
+    let Ok(own) = own else {
+        h.update(b"missing:");
+        h.update(name.as_bytes());
+        return;
+    };
+    let meta = if own.file_type().is_symlink() {
+        match std::fs::metadata(path) {
+            Ok(target) if target.is_dir() => {
+                h.update(b"link:");
+                h.update(name.as_bytes());
+                h.update(&[0]);
+                h.update(std::fs::read_link(path).unwrap_or_default().to_string_lossy().as_bytes());
+                return;
+            }
+            Ok(target) => target,
+            Err(_) => {
+                h.update(b"broken link:");
+                h.update(name.as_bytes());
+                return;
+            }
+        }
+    } else {
+        own
+    };
+    if meta.is_dir() {
+        if depth >= MAX_FOLDER_DEPTH {
+            h.update(b"deep:");
+            h.update(name.as_bytes());
+            return;
+        }
         let mut entries: Vec<_> = std::fs::read_dir(path).into_iter().flatten().flatten().map(|e| e.path()).collect();
         entries.sort();
         for e in entries {
-            let name = e.file_name().map(|n| rel.join(n)).unwrap_or_default();
-            hash_into(&e, &name, h);
+            let child = e.file_name().map(|n| rel.join(n)).unwrap_or_default();
+            hash_entry(&e, &child, h, depth + 1);
         }
-    } else {
-        match std::fs::read(path) {
-            Ok(bytes) => {
-                h.update(rel.to_string_lossy().as_bytes());
+    } else if meta.is_file() {
+        let mut file_hash = blake3::Hasher::new();
+        match std::fs::File::open(path).and_then(|f| file_hash.update_reader(f).map(|_| ())) {
+            Ok(()) => {
+                h.update(name.as_bytes());
                 h.update(&[0]);
-                h.update(blake3::hash(&bytes).as_bytes());
+                h.update(file_hash.finalize().as_bytes());
             }
             Err(_) => {
-                h.update(b"missing:");
-                h.update(rel.to_string_lossy().as_bytes());
+                h.update(b"unreadable:");
+                h.update(name.as_bytes());
             }
         }
+    } else {
+        h.update(b"special:");
+        h.update(name.as_bytes());
     }
 }

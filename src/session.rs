@@ -154,6 +154,37 @@ impl Session {
     }
 }
 
+/// Two outputs of one run may not share a file name, and none may be `run.json`: one would
+/// silently replace the other. Checked before anything is written.
+fn check_file_names(plan: &Plan, targets: &[execute::Target]) -> Result<(), SessionError> {
+    let mut owner: std::collections::BTreeMap<String, &str> = std::collections::BTreeMap::new();
+    owner.insert("run.json".to_string(), "");
+    for target in targets {
+        let node = &plan.nodes[target.index].id;
+        let names: Vec<String> = match target.value.as_ref() {
+            Value::Files(files) => files.0.iter().map(|f| f.name.clone()).collect(),
+            Value::Record(_) => vec![format!("{node}.{}.json", target.port)],
+            _ => Vec::new(),
+        };
+        for name in names {
+            // Names that differ only by `./` are one file.
+            let key = Path::new(&name).components().collect::<PathBuf>().to_string_lossy().to_string();
+            if let Some(first) = owner.insert(key.clone(), node) {
+                let who = if key == "run.json" {
+                    format!("node `{node}` writes `run.json`, the run's own record, in the output folder")
+                } else {
+                    format!("nodes `{first}` and `{node}` both write `{key}` in the output folder")
+                };
+                return Err(SessionError::Io(format!(
+                    "{who}, so one would replace the other: give them different file names (their `file` or \
+                     `name` parameter)"
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Write every target into `out_dir`: `files` values as the files they name, records of the
 /// graph's `outputs` list as `<node>.<port>.json`; then `run.json`.
 pub fn write_outputs(
@@ -164,6 +195,7 @@ pub fn write_outputs(
 ) -> Result<(), SessionError> {
     let io = |path: &Path, e: std::io::Error| SessionError::Io(format!("cannot write {}: {e}", path.display()));
     std::fs::create_dir_all(out_dir).map_err(|e| io(out_dir, e))?;
+    check_file_names(plan, targets)?;
     for target in targets {
         let (node, port) = (&plan.nodes[target.index], &target.port);
         match target.value.as_ref() {

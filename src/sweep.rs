@@ -92,6 +92,7 @@ pub fn sweep(
             .collect();
     }
     let mut rows = Vec::new();
+    let mut used_names = BTreeSet::new();
     for combo in combos {
         let mut request = base.clone();
         let mut label = Vec::new();
@@ -106,11 +107,17 @@ pub fn sweep(
             label.push(format!("{}-{}", axis.name, value));
             values.push(value.clone());
         }
-        let variant: String = label
+        let base: String = label
             .join("__")
             .chars()
             .map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' })
             .collect();
+        // Values that differ only in characters a folder name cannot hold (`a/b`, `a_b`) still
+        // get folders and rows of their own.
+        let variant = (1..)
+            .map(|k| if k == 1 { base.clone() } else { format!("{base}-{k}") })
+            .find(|name| used_names.insert(name.clone()))
+            .expect("some suffix is free");
         let dir = out_dir.join(&variant);
         let mut fields = BTreeMap::new();
         let mut ran = 0;

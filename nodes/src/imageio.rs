@@ -81,15 +81,48 @@ pub fn linear_to_srgb8(l: f32) -> u8 {
     (linear_to_srgb(l) * 255.0 + 0.5) as u8
 }
 
-/// Decode an image file with `image`, reporting failures against the file.
+/// The most pixels an image file may have: 64 million (an 8000 x 8000 photo) take about
+/// 0.8 GB as linear RGB, and the estimate works on a downscaled copy anyway. A larger header
+/// (a small file can claim any size) is an error before any pixel is decoded.
+pub const MAX_PIXELS: u64 = 64 << 20;
+
+/// An error unless a `width` x `height` image is within [`MAX_PIXELS`].
+pub fn check_pixel_count(path: &Path, width: u64, height: u64) -> Result<(), NodeError> {
+    match width.checked_mul(height) {
+        Some(n) if n <= MAX_PIXELS => Ok(()),
+        _ => Err(NodeError::file(
+            path,
+            format!(
+                "its header says {width} x {height} pixels, more than the {} million this tool reads;                  downscale the image (the estimate works at about 200 pixels across the object)",
+                MAX_PIXELS >> 20
+            ),
+        )),
+    }
+}
+
+/// Decode an image file with `image`, reporting failures against the file. The size in the
+/// header is checked first, and the decoder may allocate no more than that size implies.
 fn decode(path: &Path, format: ImageFormat) -> Result<DynamicImage, NodeError> {
     if format == ImageFormat::Hdr {
         return decode_hdr(path);
     }
-    let file = std::fs::File::open(path).map_err(|e| NodeError::file(path, format!("cannot open: {e}")))?;
-    image::ImageReader::with_format(BufReader::new(file), format)
-        .decode()
-        .map_err(|e| NodeError::file(path, format!("cannot decode as {format:?}: {e}")))
+    let open = || {
+        let file = std::fs::File::open(path).map_err(|e| NodeError::file(path, format!("cannot open: {e}")))?;
+        Ok::<_, NodeError>(image::ImageReader::with_format(BufReader::new(file), format))
+    };
+    let (w, h) =
+        open()?.into_dimensions().map_err(|e| NodeError::file(path, format!("cannot decode as {format:?}: {e}")))?;
+    check_pixel_count(path, w as u64, h as u64)?;
+    let mut reader = open()?;
+    reader.limits(decode_limits());
+    reader.decode().map_err(|e| NodeError::file(path, format!("cannot decode as {format:?}: {e}")))
+}
+
+/// Limits for `image`'s decoders: the pixel count of [`MAX_PIXELS`], in 16-bit RGBA.
+fn decode_limits() -> image::Limits {
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(MAX_PIXELS * 8 + (64 << 20));
+    limits
 }
 
 /// Radiance files open with `#?` and the writing program's name (`#?RADIANCE`, `#?RGBE`,
@@ -101,9 +134,13 @@ fn decode_hdr(path: &Path) -> Result<DynamicImage, NodeError> {
         let end = bytes.iter().position(|&b| b == b'\n').unwrap_or(bytes.len());
         bytes.splice(0..end, SIGNATURE.iter().copied());
     }
-    image::ImageReader::with_format(Cursor::new(bytes), ImageFormat::Hdr)
-        .decode()
-        .map_err(|e| NodeError::file(path, format!("cannot decode as Radiance HDR: {e}")))
+    let (w, h) = image::ImageReader::with_format(Cursor::new(&bytes), ImageFormat::Hdr)
+        .into_dimensions()
+        .map_err(|e| NodeError::file(path, format!("cannot decode as Radiance HDR: {e}")))?;
+    check_pixel_count(path, w as u64, h as u64)?;
+    let mut reader = image::ImageReader::with_format(Cursor::new(bytes), ImageFormat::Hdr);
+    reader.limits(decode_limits());
+    reader.decode().map_err(|e| NodeError::file(path, format!("cannot decode as Radiance HDR: {e}")))
 }
 
 /// Channel names of the first layer of an EXR file.
@@ -111,6 +148,11 @@ pub fn exr_channel_names(path: &Path) -> Result<Vec<String>, NodeError> {
     let meta = exr::meta::MetaData::read_from_file(path, false)
         .map_err(|e| NodeError::file(path, format!("not a readable OpenEXR file: {e}")))?;
     let header = meta.headers.first().ok_or_else(|| NodeError::file(path, "OpenEXR file has no layer"))?;
+    for h in &meta.headers {
+        let (display, data) = (h.shared_attributes.display_window.size, h.layer_size);
+        check_pixel_count(path, display.width() as u64, display.height() as u64)?;
+        check_pixel_count(path, data.width() as u64, data.height() as u64)?;
+    }
     Ok(header.channels.list.iter().map(|c| c.name.to_string()).collect())
 }
 
@@ -241,6 +283,7 @@ pub fn read_mask(path: &Path, channel: MatteChannel, threshold: f32) -> Result<M
 /// `image` only reads RGB(A) EXR. The data window is placed in the display window, as
 /// `image` does for RGB files, so depth and colour grids of one capture line up.
 pub fn read_single_channel_exr(path: &Path) -> Result<ScalarMap, NodeError> {
+    exr_channel_names(path)?;
     let img = exr::prelude::read_first_flat_layer_from_file(path)
         .map_err(|e| NodeError::file(path, format!("not a readable OpenEXR file: {e}")))?;
     let layer = &img.layer_data;
@@ -338,6 +381,46 @@ pub fn encode_mask_png(mask: &Mask) -> Result<Vec<u8>, NodeError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A PNG that is only a header claiming `w` x `h` gray pixels: a small file can say any size.
+    fn png_header_only(w: u32, h: u32) -> Vec<u8> {
+        fn crc32(bytes: &[u8]) -> u32 {
+            let mut c = 0xFFFF_FFFFu32;
+            for &b in bytes {
+                c ^= b as u32;
+                for _ in 0..8 {
+                    c = if c & 1 == 1 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                }
+            }
+            !c
+        }
+        let mut ihdr = b"IHDR".to_vec();
+        ihdr.extend_from_slice(&w.to_be_bytes());
+        ihdr.extend_from_slice(&h.to_be_bytes());
+        ihdr.extend_from_slice(&[8, 0, 0, 0, 0]);
+        let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+        // The header, then an empty data chunk and the end: the decoder reads up to the data.
+        for chunk in [ihdr, b"IDAT".to_vec(), b"IEND".to_vec()] {
+            png.extend_from_slice(&(chunk.len() as u32 - 4).to_be_bytes());
+            png.extend_from_slice(&chunk);
+            png.extend_from_slice(&crc32(&chunk).to_be_bytes());
+        }
+        png
+    }
+
+    #[test]
+    fn an_image_whose_header_claims_too_many_pixels_is_refused_before_decoding() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("huge.png");
+        std::fs::write(&path, png_header_only(16384, 16384)).unwrap();
+        for err in [read_rgb(&path).unwrap_err(), read_mask(&path, MatteChannel::Auto, 0.5).unwrap_err()] {
+            assert!(err.message.contains("16384 x 16384") && err.message.contains("64 million"), "{}", err.message);
+        }
+        // A small claimed size gets as far as the missing pixel data.
+        std::fs::write(&path, png_header_only(64, 64)).unwrap();
+        let err = read_rgb(&path).unwrap_err().message;
+        assert!(err.contains("cannot decode"), "{err}");
+    }
 
     fn groundtruth(case: &str) -> Option<std::path::PathBuf> {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/groundtruth").join(case);

@@ -305,3 +305,39 @@ fn stats_and_gc_cover_fingerprints_and_leftover_temporary_files() {
         .sum();
     assert_eq!(fingerprints, 0);
 }
+
+#[test]
+fn hashing_a_folder_with_a_fifo_and_a_link_loop_ends_and_still_sees_its_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let capture = dir.path().join("capture");
+    std::fs::create_dir(&capture).unwrap();
+    std::fs::write(capture.join("image.txt"), b"pixels").unwrap();
+    // Two links back to the folder: followed, they would loop for ever.
+    std::os::unix::fs::symlink(".", capture.join("self")).unwrap();
+    std::os::unix::fs::symlink("..", capture.join("parent")).unwrap();
+    std::os::unix::fs::symlink("image.txt", capture.join("alias.txt")).unwrap();
+    // A FIFO: opening it would block until a writer came.
+    let fifo = std::process::Command::new("mkfifo").arg(capture.join("pipe")).status().is_ok_and(|s| s.success());
+    if !fifo {
+        eprintln!("note: mkfifo is not available; the FIFO case is not checked");
+    }
+    let before = bssrdf::key::content_hash(&capture);
+    assert_eq!(before, bssrdf::key::content_hash(&capture), "hashing is deterministic");
+    std::fs::write(capture.join("image.txt"), b"other pixels").unwrap();
+    assert_ne!(before, bssrdf::key::content_hash(&capture), "an edited file changes the hash");
+}
+
+#[test]
+fn sweep_values_that_make_the_same_folder_name_keep_folders_and_rows_of_their_own() {
+    let s = Scratch::with_graph(DIAMOND);
+    let axes = [bssrdf::sweep::Axis::vary(r#"save_sum.name="x y","x_y""#).unwrap()];
+    let rows =
+        bssrdf::sweep::sweep(&s.session(), &s.request(&[], &[]), &axes, &s.config("unused"), &s.path("sweep"), None)
+            .unwrap();
+    let names: BTreeSet<String> = rows.iter().map(|r| r.variant.clone()).collect();
+    assert_eq!(names.len(), 2, "{names:?}");
+    for name in &names {
+        assert!(s.path(&format!("sweep/{name}/run.json")).is_file(), "{name} has no folder");
+    }
+    assert!(names.iter().any(|n| n.ends_with("-2")), "the second of one name is suffixed: {names:?}");
+}

@@ -118,3 +118,25 @@ fn the_command_line_exits_non_zero_and_writes_the_other_branch() {
     assert_eq!(status("save_missing"), "skipped");
     assert_eq!(status("save_marble"), "ran");
 }
+
+#[test]
+fn two_outputs_with_one_file_name_are_an_error_before_anything_is_written() {
+    for (name, says) in [("same", "nodes `first` and `second` both write `same.json`"), ("run", "writes `run.json`")] {
+        let s = Scratch::with_graph(&format!(
+            r#"(
+    nodes: [
+        (id: "x", kind: "number", params: (value: 2.0)),
+        (id: "first", kind: "save_number", params: (name: "same"), inputs: (value: "x.value")),
+        (id: "second", kind: "save_number", params: (name: "{name}"), inputs: (value: "x.value")),
+    ],
+)"#
+        ));
+        let message = match s.session().run(&s.request(&[], &[]), &s.config("out")) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("{name}: two outputs of one name were accepted"),
+        };
+        assert!(message.contains(says), "{name}: {message}");
+        let written: Vec<_> = std::fs::read_dir(s.path("out")).map(|d| d.flatten().collect()).unwrap_or_default();
+        assert!(written.is_empty(), "{name}: {written:?} written");
+    }
+}
