@@ -40,7 +40,7 @@ use std::time::Instant;
 use bssrdf_api::{RunContext, Value, Warning};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::key::{node_key, plan_keys, plan_prints, value_digest, Fingerprint, Key};
+use crate::key::{changed_files, node_key, plan_keys, plan_prints, value_digest, Fingerprint, Key};
 use crate::store::{Digests, Entry, Meta, Miss, Store, StoredOutputs};
 use crate::validate::Plan;
 
@@ -441,7 +441,19 @@ impl<'a> Coordinator<'a> {
             }
             let label = format!("`{}` ({})", node.id, node.kind.kind());
             let outcome = match result {
-                Ok(Ok(outputs)) => check_outputs(node, outputs),
+                Ok(Ok(outputs)) => check_outputs(node, outputs).and_then(|outputs| {
+                    // A file replaced while the run went on (a capture being re-exported)
+                    // would store one content's result under the other's key.
+                    let changed = print.as_ref().map(|p| changed_files(node, p)).unwrap_or_default();
+                    match changed.first() {
+                        None => Ok(outputs),
+                        Some(name) => Err(format!(
+                            "node {label}: the file of parameter `{name}` changed while the run read it, so \
+                             its result could be of either version and is not kept; run again once the file \
+                             is written"
+                        )),
+                    }
+                }),
                 Ok(Err(e)) => Err(format!("node {label}: {e}")),
                 Err(panic) => {
                     let what = panic

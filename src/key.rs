@@ -80,10 +80,7 @@ pub fn plan_prints(plan: &Plan) -> Vec<Fingerprint> {
             let mut params = std::collections::BTreeMap::new();
             for (name, value) in &node.params.values {
                 let text = if node.path_params.contains(name) {
-                    match value {
-                        ron::Value::String(s) if !s.is_empty() => format!("file:{}", content_hash(Path::new(s))),
-                        _ => "file:none".to_string(),
-                    }
+                    path_param_text(value)
                 } else {
                     ron::to_string(value).unwrap_or_default()
                 };
@@ -98,6 +95,28 @@ pub fn plan_prints(plan: &Plan) -> Vec<Fingerprint> {
                 key: String::new(),
             }
         })
+        .collect()
+}
+
+/// What a path parameter puts in a key: the hash of the file's (or folder's) contents now.
+pub fn path_param_text(value: &ron::Value) -> String {
+    match value {
+        ron::Value::String(s) if !s.is_empty() => format!("file:{}", content_hash(Path::new(s))),
+        _ => "file:none".to_string(),
+    }
+}
+
+/// The path parameters of a node whose files no longer hash as `print` says: a file that
+/// changed between keying the node and the end of its run, so its result may be of either
+/// content and must not be stored under that key.
+pub fn changed_files(node: &crate::validate::PlanNode, print: &Fingerprint) -> Vec<String> {
+    node.path_params
+        .iter()
+        .filter(|name| {
+            let now = node.params.values.get(*name).map(path_param_text);
+            now.as_ref() != print.params.get(*name)
+        })
+        .cloned()
         .collect()
 }
 

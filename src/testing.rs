@@ -215,11 +215,19 @@ pub mod fixtures {
             vec![PortSpec::output("size", ValueType::Scalar, "bytes")]
         }
         fn params(&self) -> Vec<ParamSpec> {
-            vec![ParamSpec::path("path", "the file")]
+            vec![
+                ParamSpec::path("path", "the file"),
+                ParamSpec::bool("append_after_reading", false, "append a byte once read, as a writer might"),
+            ]
         }
         fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
             let path = ctx.params.path("path").ok_or_else(|| NodeError::param("path", "is empty"))?;
             let bytes = std::fs::read(&path).map_err(|e| NodeError::file(&path, e))?;
+            if matches!(ctx.params.get("append_after_reading"), Some(ron::Value::Bool(true))) {
+                let mut grown = bytes.clone();
+                grown.push(b'!');
+                std::fs::write(&path, grown).map_err(|e| NodeError::file(&path, e))?;
+            }
             Ok(out("size", Scalar(bytes.len() as f64)))
         }
     }

@@ -140,3 +140,29 @@ fn two_outputs_with_one_file_name_are_an_error_before_anything_is_written() {
         assert!(written.is_empty(), "{name}: {written:?} written");
     }
 }
+
+#[test]
+fn a_file_that_changes_while_the_run_reads_it_gives_no_cached_result() {
+    let s = Scratch::with_graph(
+        r#"(
+    nodes: [
+        (id: "size", kind: "file_size", params: (path: "data.txt", append_after_reading: true)),
+        (id: "save", kind: "save_number", inputs: (value: "size.size")),
+    ],
+)"#,
+    );
+    std::fs::write(s.path("data.txt"), b"12345").unwrap();
+    let session = s.session();
+    let mut config = s.config("out");
+    config.cache_dir = Some(s.path("cache"));
+    let message = match session.run(&s.request(&[], &[]), &config) {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a result read from a changing file was accepted"),
+    };
+    assert!(message.contains("changed while the run read it"), "{message}");
+    // Once the file holds still, the node runs on what it holds, and only then is cached.
+    let steady = ["size.append_after_reading=false"];
+    let run = session.run(&s.request(&steady, &[]), &config).unwrap();
+    assert!(run.report.ids_with(Status::Ran).contains("size"));
+    assert_eq!(super::support::read(&s.path("out/result.json")), br#"{"value":6.0}"#.to_vec());
+}
