@@ -4,7 +4,33 @@
 /// bump it when a change here changes any result.
 pub const VERSION: u32 = 1;
 
-use bssrdf_api::DipoleParams;
+/// The relative index of refraction every node accepts: where the polynomial diffuse
+/// Fresnel reflectance Fdr of Jensen et al., which the dipole needs, stays in (0, 1).
+pub const ETA_RANGE: std::ops::RangeInclusive<f64> = 1.0..=3.0;
+
+/// Why `eta` is not in [`ETA_RANGE`], if it is not.
+pub fn eta_problem(eta: f64) -> Option<String> {
+    (!(eta.is_finite() && ETA_RANGE.contains(&eta))).then(|| {
+        format!(
+            "the relative index of refraction must be in [{}, {}] (where the dipole's diffuse Fresnel fit holds), \
+             got {eta}",
+            ETA_RANGE.start(),
+            ETA_RANGE.end()
+        )
+    })
+}
+
+/// `eta` if it is in [`ETA_RANGE`]; otherwise an error naming the parameter, or the input
+/// port when `from_input`, called `name`.
+pub fn check_eta(eta: f64, name: &str, from_input: bool) -> Result<f64, NodeError> {
+    match eta_problem(eta) {
+        None => Ok(eta),
+        Some(m) if from_input => Err(NodeError::input(name, m)),
+        Some(m) => Err(NodeError::param(name, m)),
+    }
+}
+
+use bssrdf_api::{DipoleParams, NodeError};
 
 /// Unpolarised Fresnel transmittance from air (index 1) into a medium of relative index
 /// `eta`, for a ray making angle acos(cos_i) with the normal: 1 - (rs^2 + rp^2) / 2.

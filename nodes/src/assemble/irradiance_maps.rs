@@ -23,15 +23,7 @@ struct P {
 }
 
 /// Check an index of refraction from a parameter or an input.
-pub(crate) fn check_eta(eta: f64, name: &str, from_input: bool) -> Result<f64, NodeError> {
-    if eta.is_finite() && eta > 0.0 && eta <= 4.0 {
-        Ok(eta)
-    } else if from_input {
-        Err(NodeError::input(name, format!("index of refraction must be in (0, 4], got {eta}")))
-    } else {
-        Err(NodeError::param(name, format!("index of refraction must be in (0, 4], got {eta}")))
-    }
-}
+pub(crate) use crate::optics::check_eta;
 
 fn decode(params: &Params) -> Result<f64, NodeError> {
     let p: P = params.decode().map_err(|e| NodeError::new(format!("parameters: {e}")))?;

@@ -67,9 +67,6 @@ const MAX_CSV_SAMPLES: i64 = 1_000_000;
 /// only hold the tail a renderer cannot see.
 const CSV_FALLOFF: f64 = 1e-4;
 
-/// The dipole's diffuse Fresnel fit (Fdr) and so its reflectance hold for eta in this range.
-const ETA_RANGE: std::ops::RangeInclusive<f64> = 1.0..=3.0;
-
 /// Checked parameters.
 struct Settings {
     /// The output file prefix, relative to the output folder; may hold folders.
@@ -126,18 +123,6 @@ impl P {
             csv_samples: self.csv_samples as usize,
             csv_max_mm: (self.csv_max_mm > 0.0).then_some(self.csv_max_mm),
         })
-    }
-}
-
-fn check_eta(eta: f64) -> Result<f64, String> {
-    if eta.is_finite() && ETA_RANGE.contains(&eta) {
-        Ok(eta)
-    } else {
-        Err(format!(
-            "the dipole's diffuse Fresnel fit holds for eta in [{}, {}], got {eta}",
-            ETA_RANGE.start(),
-            ETA_RANGE.end()
-        ))
     }
 }
 
@@ -216,7 +201,9 @@ fn export_dipoles(profile: &Profile, eta_input: Option<f64>) -> Result<[DipolePa
             )));
         }
         if eta_input.is_none() {
-            check_eta(d.eta).map_err(|m| bad(format!("channel {name}: {m}; connect an `eta` input to override it")))?;
+            if let Some(m) = crate::optics::eta_problem(d.eta) {
+                return Err(bad(format!("channel {name}: {m}; connect an `eta` input to override it")));
+            }
         }
         dipoles[c] = DipoleParams { eta: eta_input.unwrap_or(d.eta), ..d };
     }
@@ -535,7 +522,7 @@ impl Node for ExportMaterial {
         let settings = ctx.params::<P>()?.check()?;
         let profile = ctx.input::<Profile>("profile")?;
         let eta_input = match ctx.optional_input::<Scalar>("eta")? {
-            Some(eta) => Some(check_eta(eta.0).map_err(|m| NodeError::input("eta", m))?),
+            Some(eta) => Some(crate::optics::check_eta(eta.0, "eta", true)?),
             None => None,
         };
         let dipoles = export_dipoles(profile, eta_input)?;

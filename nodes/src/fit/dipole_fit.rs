@@ -40,21 +40,9 @@ struct Settings {
     free_scale: bool,
 }
 
-/// Where the polynomial Fdr of Jensen et al. stays a reflectance in (0, 1).
-const ETA_RANGE: std::ops::RangeInclusive<f64> = 1.0..=3.0;
-
-fn check_eta(eta: f64, what: &str) -> Result<f64, NodeError> {
-    if eta.is_finite() && ETA_RANGE.contains(&eta) {
-        Ok(eta)
-    } else {
-        let message = format!("relative index of refraction must be in [1, 3], got {eta}");
-        Err(if what == "param" { NodeError::param("eta", message) } else { NodeError::input("eta", message) })
-    }
-}
-
 fn decode(params: &Params) -> Result<Settings, NodeError> {
     let p: P = params.decode().map_err(|e| NodeError::new(format!("parameters: {e}")))?;
-    Ok(Settings { eta: check_eta(p.eta, "param")?, free_scale: p.free_scale })
+    Ok(Settings { eta: crate::optics::check_eta(p.eta, "eta", false)?, free_scale: p.free_scale })
 }
 
 impl Node for DipoleFit {
@@ -128,7 +116,7 @@ impl Node for DipoleFit {
         let settings = decode(ctx.params)?;
         let mut eta = settings.eta;
         if let Some(Scalar(e)) = ctx.optional_input::<Scalar>("eta")? {
-            eta = check_eta(*e, "input")?;
+            eta = crate::optics::check_eta(*e, "eta", true)?;
         }
         let profile: &Profile = ctx.input("profile")?;
         if profile.channels.is_empty() {

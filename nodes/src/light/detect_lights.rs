@@ -294,100 +294,6 @@ fn contour_pixels(lum: &[f64], mask: &Mask, sigma: f64, inset: f64) -> Vec<(f64,
     out
 }
 
-/// Solve the symmetric system `G[set, set] z = rhs[set]` by Gaussian elimination with
-/// partial pivoting; a ridge of 1e-12 of the diagonal keeps empty columns solvable.
-fn solve_subset(gram: &[f64], rhs: &[f64], n: usize, set: &[usize]) -> Vec<f64> {
-    let m = set.len();
-    let scale = set.iter().map(|&i| gram[i * n + i]).fold(0.0, f64::max).max(1e-300);
-    let mut a: Vec<f64> = vec![0.0; m * (m + 1)];
-    for (p, &i) in set.iter().enumerate() {
-        for (q, &j) in set.iter().enumerate() {
-            a[p * (m + 1) + q] = gram[i * n + j] + if p == q { 1e-12 * scale } else { 0.0 };
-        }
-        a[p * (m + 1) + m] = rhs[i];
-    }
-    for col in 0..m {
-        let pivot = (col..m).max_by(|&x, &y| a[x * (m + 1) + col].abs().total_cmp(&a[y * (m + 1) + col].abs()));
-        let pivot = pivot.unwrap_or(col);
-        for k in 0..=m {
-            a.swap(col * (m + 1) + k, pivot * (m + 1) + k);
-        }
-        let d = a[col * (m + 1) + col];
-        if d.abs() < 1e-300 {
-            continue;
-        }
-        for row in col + 1..m {
-            let f = a[row * (m + 1) + col] / d;
-            for k in col..=m {
-                a[row * (m + 1) + k] -= f * a[col * (m + 1) + k];
-            }
-        }
-    }
-    let mut z = vec![0.0; m];
-    for row in (0..m).rev() {
-        let mut v = a[row * (m + 1) + m];
-        for k in row + 1..m {
-            v -= a[row * (m + 1) + k] * z[k];
-        }
-        let d = a[row * (m + 1) + row];
-        z[row] = if d.abs() < 1e-300 { 0.0 } else { v / d };
-    }
-    z
-}
-
-/// min 1/2 x^T G x - b^T x subject to x >= 0: Lawson and Hanson's active set method on
-/// the normal equations, exact for these systems of a handful of unknowns.
-fn nnls(gram: &[f64], rhs: &[f64], n: usize) -> Vec<f64> {
-    let mut x = vec![0.0; n];
-    let mut passive: Vec<usize> = Vec::new();
-    let tol = 1e-12 * rhs.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-300);
-    let gradient = |x: &[f64]| -> Vec<f64> {
-        (0..n).map(|i| rhs[i] - (0..n).map(|j| gram[i * n + j] * x[j]).sum::<f64>()).collect()
-    };
-    for _ in 0..3 * n + 3 {
-        let w = gradient(&x);
-        let Some(t) = (0..n).filter(|j| !passive.contains(j) && w[*j] > tol).max_by(|a, b| w[*a].total_cmp(&w[*b]))
-        else {
-            break;
-        };
-        passive.push(t);
-        for _ in 0..3 * n + 3 {
-            let z = solve_subset(gram, rhs, n, &passive);
-            if z.iter().all(|v| *v > 0.0) {
-                for (p, &i) in passive.iter().enumerate() {
-                    x[i] = z[p];
-                }
-                break;
-            }
-            // Step from x towards z until the first passive variable reaches zero.
-            let mut alpha = 1.0f64;
-            for (p, &i) in passive.iter().enumerate() {
-                if z[p] <= 0.0 {
-                    let d = x[i] - z[p];
-                    if d > 0.0 {
-                        alpha = alpha.min(x[i] / d);
-                    } else {
-                        alpha = 0.0;
-                    }
-                }
-            }
-            for (p, &i) in passive.iter().enumerate() {
-                x[i] += alpha * (z[p] - x[i]);
-            }
-            passive.retain(|&i| x[i] > 1e-15 * x.iter().fold(0.0f64, |m, v| m.max(*v)).max(1e-300));
-            for (i, v) in x.iter_mut().enumerate() {
-                if !passive.contains(&i) {
-                    *v = 0.0;
-                }
-            }
-            if passive.is_empty() {
-                break;
-            }
-        }
-    }
-    x
-}
-
 /// Weighted least squares of `y ~ X x`, x >= 0, from features computed per sample;
 /// returns the coefficients and the weighted residual sum of squares.
 fn solve_nonneg(n: usize, samples: usize, mut row: impl FnMut(usize, &mut [f64]) -> (f64, f64)) -> (Vec<f64>, f64) {
@@ -413,7 +319,7 @@ fn solve_nonneg(n: usize, samples: usize, mut row: impl FnMut(usize, &mut [f64])
             gram[j * n + i] = gram[i * n + j];
         }
     }
-    let x = nnls(&gram, &rhs, n);
+    let x = crate::solve::normal::nnls_gram(&gram, &rhs, n);
     let mut rss = yy;
     for i in 0..n {
         rss -= 2.0 * rhs[i] * x[i];
@@ -915,7 +821,7 @@ impl Node for DetectLights {
     }
     fn version(&self) -> u32 {
         bssrdf_api::compose_version(
-            3,
+            4,
             &[crate::shape::inflation::VERSION, crate::shape::VERSION, crate::imageio::VERSION],
         )
     }

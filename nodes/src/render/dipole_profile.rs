@@ -33,14 +33,6 @@ fn known_names() -> String {
     MATERIALS.iter().map(|m| m.name).collect::<Vec<_>>().join(", ")
 }
 
-fn check_eta(eta: f64, name: &str, input: bool) -> Result<f64, NodeError> {
-    if eta.is_finite() && (1.0..=3.0).contains(&eta) {
-        return Ok(eta);
-    }
-    let msg = format!("the dipole's diffuse Fresnel fit holds for eta in [1, 3], got {eta}");
-    Err(if input { NodeError::input(name, msg) } else { NodeError::param(name, msg) })
-}
-
 fn decode(params: &Params) -> Result<Spec, NodeError> {
     let p: P = params.decode().map_err(|e| NodeError::new(format!("parameters: {e}")))?;
     let sigma_s_prime = super::vec3_param("sigma_s_prime", &p.sigma_s_prime)?;
@@ -52,7 +44,7 @@ fn decode(params: &Params) -> Result<Spec, NodeError> {
             return Err(NodeError::param("unit", format!("unknown unit {other:?}; use \"mm\" or \"object_width\"")))
         }
     };
-    let eta = check_eta(p.eta, "eta", false)?;
+    let eta = crate::optics::check_eta(p.eta, "eta", false)?;
     let (sigma_s_prime, sigma_a) = if p.material.is_empty() {
         (sigma_s_prime, sigma_a)
     } else {
@@ -135,7 +127,7 @@ impl Node for DipoleProfile {
 
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
         let spec = decode(ctx.params)?;
-        let eta = check_eta(resolve_eta(ctx, spec.eta)?, "eta", true)?;
+        let eta = crate::optics::check_eta(resolve_eta(ctx, spec.eta)?, "eta", true)?;
         let channels = (0..3)
             .map(|c| ChannelProfile {
                 dipole: Some(DipoleParams { sigma_s_prime: spec.sigma_s_prime[c], sigma_a: spec.sigma_a[c], eta }),

@@ -607,7 +607,7 @@ mod tests {
         // at the critical angle).
         let radius = 5.0;
         for (name, p) in [("marble", dipole("marble")), ("raw", raw(20, 6.0)), ("hermite", hermite(12, 0.5))] {
-            for eta in [1.3, 0.75] {
+            for eta in [1.3, 2.5] {
                 let tr = Transmission::new(eta, 600).unwrap();
                 let rad = SphereRadiosity::new(&p, radius, 600, &tr).unwrap();
                 let top = peak(&rad);
@@ -632,7 +632,7 @@ mod tests {
         let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 1, radius: 2.2 * radius };
         let channel = ChannelProfile { raw: Some((basis, vec![c])), ..Default::default() };
         let p = Profile { unit: DistanceUnit::Mm, channels: vec![channel; 3] };
-        for eta in [1.3, 1.0, 0.75] {
+        for eta in [1.3, 1.0, 2.5] {
             // The midpoint rule on a million steps, to 1e-9 even at the edge of total
             // internal reflection.
             let steps = 1_000_000;

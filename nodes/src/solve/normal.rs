@@ -252,6 +252,79 @@ pub(crate) fn forward_substitute(l: &[f64], n: usize, b: &mut [f64]) {
 
 /// `lambda_max / lambda_min` of a symmetric k x k matrix; infinite when it is not positive
 /// definite in floating point (or the eigenvalues cannot be computed).
+/// Lawson–Hanson active-set solution of min x^T G x - 2 g^T x over x >= 0, G positive
+/// semi-definite (m x m) and small: the one non-negative least squares on normal equations
+/// (light intensities, smoothed profiles; `dense_solve` works on the R factor instead).
+pub(crate) fn nnls_gram(g: &[f64], rhs: &[f64], m: usize) -> Vec<f64> {
+    let scale = (0..m).map(|i| g[i * m + i]).fold(0.0f64, f64::max).max(1e-300);
+    let tol = 1e-12 * scale * rhs.iter().map(|r| r.abs()).fold(0.0f64, f64::max).max(1e-300) / scale.sqrt();
+    let mut x = vec![0.0; m];
+    let mut passive = vec![false; m];
+    for _ in 0..3 * m {
+        let w: Vec<f64> = (0..m).map(|i| rhs[i] - (0..m).map(|j| g[i * m + j] * x[j]).sum::<f64>()).collect();
+        let Some((add, &wmax)) = w.iter().enumerate().filter(|(i, _)| !passive[*i]).max_by(|a, b| a.1.total_cmp(b.1))
+        else {
+            break;
+        };
+        if wmax <= tol {
+            break;
+        }
+        passive[add] = true;
+        loop {
+            let z = solve_passive(g, rhs, &passive, m);
+            if (0..m).all(|i| !passive[i] || z[i] > 0.0) {
+                x = z;
+                break;
+            }
+            let alpha = (0..m)
+                .filter(|&i| passive[i] && z[i] <= 0.0)
+                .map(|i| x[i] / (x[i] - z[i]))
+                .fold(f64::INFINITY, f64::min);
+            for i in 0..m {
+                x[i] += alpha * (z[i] - x[i]);
+                if passive[i] && x[i] <= 1e-15 * scale.sqrt() {
+                    passive[i] = false;
+                    x[i] = 0.0;
+                }
+            }
+            if !passive.iter().any(|&p| p) {
+                break;
+            }
+        }
+    }
+    x
+}
+
+/// G_PP z_P = g_P by Cholesky, zero outside the passive set P.
+fn solve_passive(g: &[f64], rhs: &[f64], passive: &[bool], m: usize) -> Vec<f64> {
+    let idx: Vec<usize> = (0..m).filter(|&i| passive[i]).collect();
+    let n = idx.len();
+    let mut l = vec![0.0; n * n];
+    for a in 0..n {
+        for b in 0..=a {
+            let mut v = g[idx[a] * m + idx[b]];
+            for c in 0..b {
+                v -= l[a * n + c] * l[b * n + c];
+            }
+            l[a * n + b] = if a == b { v.max(1e-300).sqrt() } else { v / l[b * n + b] };
+        }
+    }
+    let mut z = vec![0.0; n];
+    for a in 0..n {
+        let v = rhs[idx[a]] - (0..a).map(|c| l[a * n + c] * z[c]).sum::<f64>();
+        z[a] = v / l[a * n + a];
+    }
+    for a in (0..n).rev() {
+        let v = z[a] - (a + 1..n).map(|c| l[c * n + a] * z[c]).sum::<f64>();
+        z[a] = v / l[a * n + a];
+    }
+    let mut out = vec![0.0; m];
+    for (a, &i) in idx.iter().enumerate() {
+        out[i] = z[a];
+    }
+    out
+}
+
 pub(crate) fn condition_number(k: usize, g: &[f64]) -> f64 {
     let m = Mat::<f64>::from_fn(k, k, |i, j| g[i * k + j]);
     match vector_state::faer(|| m.self_adjoint_eigenvalues(Side::Lower)) {
