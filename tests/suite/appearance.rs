@@ -11,14 +11,7 @@ use std::path::{Path, PathBuf};
 use bssrdf::session::RunConfig;
 
 use super::controlled::{session, shared_groundtruth};
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
-}
+use super::single::{json, repo, rms_after_one_gain};
 
 /// New objects and lights the estimates are relit on: none is a capture's own.
 const TARGETS: [(&str, [&str; 6]); 3] = [
@@ -66,21 +59,6 @@ fn read_rgb(path: &Path) -> bssrdf_api::Image {
 fn read_matte(path: &Path) -> bssrdf_api::Mask {
     bssrdf_nodes::imageio::read_mask(path, bssrdf_nodes::imageio::MatteChannel::Auto, 0.5)
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
-}
-
-/// Relative RMS over the matte of `gain * render` against `truth`, with the one gain shared
-/// by the three channels that fits best (a photo does not give the light's power).
-fn rms_after_one_gain(render: &bssrdf_api::Image, truth: &bssrdf_api::Image, matte: &bssrdf_api::Mask) -> f64 {
-    let object: Vec<usize> = (0..matte.len()).filter(|&i| matte.data[i]).collect();
-    let dot = |a: &bssrdf_api::Image, b: &bssrdf_api::Image| -> f64 {
-        object.iter().flat_map(|&i| (0..3).map(move |c| a.data[i][c] as f64 * b.data[i][c] as f64)).sum()
-    };
-    let gain = dot(render, truth) / dot(render, render);
-    let residual: f64 = object
-        .iter()
-        .flat_map(|&i| (0..3).map(move |c| (gain * render.data[i][c] as f64 - truth.data[i][c] as f64).powi(2)))
-        .sum();
-    (residual / dot(truth, truth)).sqrt()
 }
 
 fn vec3(info: &serde_json::Value, key: &str) -> String {

@@ -8,11 +8,11 @@ use bssrdf::testing::EventLog;
 
 use super::controlled::{session, shared_groundtruth};
 
-fn repo() -> PathBuf {
+pub(super) fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn json(path: &std::path::Path) -> serde_json::Value {
+pub(super) fn json(path: &std::path::Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
@@ -131,7 +131,11 @@ fn angle_deg(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 /// Relative RMS over the matte of `gain * render` against `photo`, with the one gain shared
 /// by the three channels that fits best: the light's power is unknown.
-fn rms_after_one_gain(render: &bssrdf_api::Image, photo: &bssrdf_api::Image, matte: &bssrdf_api::Mask) -> f64 {
+pub(super) fn rms_after_one_gain(
+    render: &bssrdf_api::Image,
+    photo: &bssrdf_api::Image,
+    matte: &bssrdf_api::Mask,
+) -> f64 {
     let object: Vec<usize> = (0..matte.len()).filter(|&i| matte.data[i]).collect();
     let dot = |a: &bssrdf_api::Image, b: &bssrdf_api::Image| -> f64 {
         object.iter().flat_map(|&i| (0..3).map(move |c| a.data[i][c] as f64 * b.data[i][c] as f64)).sum()
