@@ -3,21 +3,23 @@
 //!
 //! `run.json` is a contract read by scripts:
 //! `{"graph": "...", "seconds": 1.23, "nodes": [{"id", "kind", "status", "seconds", "key", "error"?}],
-//! "warnings": [{"node", "message"}]}`. `status` is `ran`, `cached`, `failed` (with the
+//! "warnings": [{"node", "message"}], "files": ["profile.json", ...]}`. `status` is `ran`, `cached`, `failed` (with the
 //! node's `error`) or `skipped` (a node upstream failed); the warnings are those of every
-//! needed node in the topological order of `nodes`, an empty list when there are none. A
+//! needed node in the topological order of `nodes`, an empty list when there are none;
+//! `files` names every file the run wrote in the output folder. A
 //! failed run writes its `run.json` too, with every output that did not depend on the
 //! failure.
 
 use std::fmt;
-use std::path::{Component, Path, PathBuf};
+use std::path::{Path, PathBuf};
 
 use bssrdf_api::{Registry, Value};
 
 use crate::diagnostics::Diagnostics;
 use crate::execute::{self, RunError, RunOptions, RunOutput};
 use crate::graph::GraphDoc;
-use crate::store::{write_atomic, Store};
+use crate::outdir::{self, OutputFile};
+use crate::store::Store;
 use crate::validate::{validate, Plan};
 
 pub struct Session {
@@ -186,41 +188,43 @@ fn check_file_names(plan: &Plan, targets: &[execute::Target]) -> Result<(), Sess
 }
 
 /// Write every target into `out_dir`: `files` values as the files they name, records of the
-/// graph's `outputs` list as `<node>.<port>.json`; then `run.json`.
+/// graph's `outputs` list as `<node>.<port>.json`; then `run.json`, which lists them under
+/// `"files"`. The folder is replaced as a whole ([`outdir::replace`]): a run that cannot
+/// write leaves the previous run's outputs as they were, and an earlier run's files that
+/// this one does not write are removed.
 pub fn write_outputs(
     plan: &Plan,
     report: &execute::RunReport,
     targets: &[execute::Target],
     out_dir: &Path,
 ) -> Result<(), SessionError> {
-    let io = |path: &Path, e: std::io::Error| SessionError::Io(format!("cannot write {}: {e}", path.display()));
-    std::fs::create_dir_all(out_dir).map_err(|e| io(out_dir, e))?;
     check_file_names(plan, targets)?;
+    let mut files = Vec::new();
     for target in targets {
         let (node, port) = (&plan.nodes[target.index], &target.port);
         match target.value.as_ref() {
-            Value::Files(files) => {
-                for f in &files.0 {
-                    let rel = Path::new(&f.name);
-                    if rel.components().any(|c| !matches!(c, Component::Normal(_))) {
+            Value::Files(produced) => {
+                for f in &produced.0 {
+                    if !outdir::is_plain_relative(&f.name) {
                         return Err(SessionError::Io(format!(
                             "node `{}` wants to write `{}`, which is not a plain relative path inside the output folder",
                             node.id, f.name
                         )));
                     }
-                    let path = out_dir.join(rel);
-                    write_atomic(&path, &f.bytes).map_err(|e| io(&path, e))?;
+                    files.push(OutputFile { name: f.name.clone(), bytes: f.bytes.clone() });
                 }
             }
             Value::Record(r) => {
-                let path = out_dir.join(format!("{}.{port}.json", node.id));
                 let text = serde_json::to_string_pretty(&r.0).unwrap_or_default();
-                write_atomic(&path, text.as_bytes()).map_err(|e| io(&path, e))?;
+                files.push(OutputFile { name: format!("{}.{port}.json", node.id), bytes: text.into_bytes() });
             }
             _ => {}
         }
     }
-    let path = out_dir.join("run.json");
-    let text = serde_json::to_string_pretty(report).unwrap_or_default();
-    write_atomic(&path, text.as_bytes()).map_err(|e| io(&path, e))
+    let mut run = serde_json::to_value(report).unwrap_or_default();
+    if let Some(fields) = run.as_object_mut() {
+        fields.insert("files".into(), files.iter().map(|f| f.name.clone()).collect());
+    }
+    let text = serde_json::to_string_pretty(&run).unwrap_or_default();
+    outdir::replace(out_dir, &files, text.as_bytes()).map_err(SessionError::Io)
 }

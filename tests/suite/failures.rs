@@ -85,6 +85,23 @@ fn a_failed_branch_reruns_after_the_fix_and_the_other_comes_from_the_cache() {
 }
 
 #[test]
+fn a_failed_run_into_an_earlier_runs_folder_leaves_none_of_that_runs_files() {
+    let s = Scratch::with_graph(TWO_BRANCHES);
+    let session = s.session();
+    session.run(&s.request(&["bad.how=\"none\""], &[]), &s.config("out")).unwrap();
+    assert!(s.path("out/bad.json").is_file() && s.path("out/good.json").is_file());
+    std::fs::write(s.path("out/notes.txt"), "mine").unwrap();
+    assert!(session.run(&s.request(&[], &[]), &s.config("out")).is_err());
+    // The earlier bad.json would pass for this run's: it is gone, and run.json lists what is there.
+    assert!(!s.path("out/bad.json").exists(), "the earlier run's bad.json stayed beside the failed run's outputs");
+    assert!(s.path("out/good.json").is_file());
+    assert_eq!(std::fs::read_to_string(s.path("out/notes.txt")).unwrap(), "mine");
+    let run = run_json(&s);
+    assert_eq!(run["files"], serde_json::json!(["good.json"]));
+    assert_eq!(status_of(&run, "bad"), "failed");
+}
+
+#[test]
 fn the_command_line_exits_non_zero_and_writes_the_other_branch() {
     let s = Scratch::with_graph(TWO_BRANCHES);
     // The binary knows only the pipeline's kinds: run the same shape of failure with a
