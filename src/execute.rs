@@ -343,7 +343,7 @@ impl<'a> Coordinator<'a> {
         match miss {
             Miss::Corrupt(why) => {
                 let msg = format!("node `{id}`: {why}; removed it and recomputing");
-                tracing::warn!("{msg}");
+                tracing::debug!("{msg}");
                 self.cache_warnings.push(msg);
                 self.events.push(Event::Corrupt(id.clone()));
             }
@@ -477,7 +477,7 @@ impl<'a> Coordinator<'a> {
                 if let Some(store) = store {
                     if let Err(e) = store.put(&key, &outputs, &meta) {
                         let msg = format!("node {label}: could not write its cache entry: {e}");
-                        tracing::warn!("{msg}");
+                        tracing::debug!("{msg}");
                         cache_warning = Some(msg);
                     }
                     if let Some(print) = &print {

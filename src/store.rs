@@ -1,8 +1,9 @@
 //! The on-disk, content-addressed cache of node results.
 //!
 //! Layout under the cache folder:
-//! - `objects/ab/abcdef...`: one entry per key: an 8-byte magic naming the entry format;
-//!   then two sections, each its length (u64 LE), its blake3 and its bytes: the [`Meta`]
+//! - `objects/ab/abcdef...`: one entry per key: an 8-byte magic naming the entry format,
+//!   the key itself (32 bytes: an entry copied or renamed under another key's name is
+//!   damage, not a hit); then two sections, each its length (u64 LE), its blake3 and its bytes: the [`Meta`]
 //!   (postcard): the digest of each output value by port **and the node's warnings**, which
 //!   are part of its result; the scheduler reads it alone, without the values, to key the
 //!   nodes downstream and to list the warnings. Then the payload: the output values.
@@ -10,8 +11,9 @@
 //!   last run, so `explain` can say why a node is dirty.
 //!
 //! The entry format is versioned in the header, not in the key (a key names a computation,
-//! see [`crate::key`]): the magic is `BSSRDFC3` for the current format; `BSSRDFC1` entries
-//! (values only) and `BSSRDFC2` ones (no digests) are [`EntryState::Outdated`]: a miss,
+//! see [`crate::key`]): the magic is `BSSRDFC4` for the current format; `BSSRDFC1` entries
+//! (values only), `BSSRDFC2` ones (no digests) and `BSSRDFC3` ones (no key) are
+//! [`EntryState::Outdated`]: a miss,
 //! recomputed under the same key, the new entry replacing the old. Any other header is
 //! damage.
 //!
@@ -35,9 +37,11 @@ use bssrdf_api::Value;
 use crate::key::{Fingerprint, Key};
 
 /// The magic of the current entry format.
-const MAGIC: &[u8; 8] = b"BSSRDFC3";
+const MAGIC: &[u8; 8] = b"BSSRDFC4";
 /// The magics of older entry formats, which this version does not read.
-const OLD_MAGICS: [&[u8; 8]; 2] = [b"BSSRDFC1", b"BSSRDFC2"];
+const OLD_MAGICS: [&[u8; 8]; 3] = [b"BSSRDFC1", b"BSSRDFC2", b"BSSRDFC3"];
+/// The magic and the key the entry belongs to.
+const HEADER: usize = 8 + 32;
 /// A section's length and checksum.
 const SECTION_HEADER: usize = 8 + 32;
 
@@ -144,7 +148,7 @@ impl Store {
             Ok(b) => b,
             Err(_) => return Err(Miss::Absent),
         };
-        let decoded = decode_meta(&bytes).and_then(|(meta, rest)| {
+        let decoded = decode_meta(&bytes, key).and_then(|(meta, rest)| {
             let (payload, rest) = section(rest, "payload")?;
             if !rest.is_empty() {
                 return Err(Bad::Damaged(format!("has {} bytes after its payload", rest.len())));
@@ -163,8 +167,8 @@ impl Store {
     pub fn meta(&self, key: &Key) -> Result<Meta, Miss> {
         let path = self.entry_path(key);
         let mut file = fs::File::open(&path).map_err(|_| Miss::Absent)?;
-        // The magic and the first section's header, then that section.
-        let mut head = vec![0u8; 8 + SECTION_HEADER];
+        // The header and the first section's header, then that section.
+        let mut head = vec![0u8; HEADER + SECTION_HEADER];
         let mut got = 0;
         while got < head.len() {
             match file.read(&mut head[got..]) {
@@ -174,15 +178,15 @@ impl Store {
             }
         }
         head.truncate(got);
-        let want = if head.len() == 8 + SECTION_HEADER && &head[..8] == MAGIC {
-            u64::from_le_bytes(head[8..16].try_into().expect("8 bytes")).min(1 << 24) as usize
+        let want = if head.len() == HEADER + SECTION_HEADER && &head[..8] == MAGIC {
+            u64::from_le_bytes(head[HEADER..HEADER + 8].try_into().expect("8 bytes")).min(1 << 24) as usize
         } else {
             0
         };
         let mut body = vec![0u8; want];
         let read = file.read_exact(&mut body).map(|_| body.len()).unwrap_or(0);
         head.extend_from_slice(&body[..read]);
-        let meta = self.verdict(&path, decode_meta(&head).map(|(m, _)| m))?;
+        let meta = self.verdict(&path, decode_meta(&head, key).map(|(m, _)| m))?;
         touch(&path);
         Ok(meta)
     }
@@ -207,8 +211,9 @@ impl Store {
         }
         let digest_bytes = postcard::to_stdvec(meta).map_err(std::io::Error::other)?;
         let payload = postcard::to_stdvec(outputs).map_err(std::io::Error::other)?;
-        let mut bytes = Vec::with_capacity(8 + 2 * SECTION_HEADER + digest_bytes.len() + payload.len());
+        let mut bytes = Vec::with_capacity(HEADER + 2 * SECTION_HEADER + digest_bytes.len() + payload.len());
         bytes.extend_from_slice(MAGIC);
+        bytes.extend_from_slice(&key.0);
         for part in [&digest_bytes, &payload] {
             bytes.extend_from_slice(&(part.len() as u64).to_le_bytes());
             bytes.extend_from_slice(blake3::hash(part).as_bytes());
@@ -314,15 +319,25 @@ fn touch(path: &Path) {
     }
 }
 
-/// The magic and the meta section of an entry's bytes: the meta and the bytes after.
-fn decode_meta(bytes: &[u8]) -> Result<(Meta, &[u8]), Bad> {
+/// The header and the meta section of the entry of `key`: the meta and the bytes after.
+fn decode_meta<'a>(bytes: &'a [u8], key: &Key) -> Result<(Meta, &'a [u8]), Bad> {
     if bytes.len() >= 8 && OLD_MAGICS.iter().any(|m| &bytes[..8] == *m) {
         return Err(Bad::Outdated);
     }
     if bytes.len() < 8 || &bytes[..8] != MAGIC {
         return Err(Bad::Damaged("has no valid header (truncated or not a cache entry)".into()));
     }
-    let (meta, rest) = section(&bytes[8..], "digests and warnings")?;
+    if bytes.len() < HEADER {
+        return Err(Bad::Damaged("is truncated inside its header".into()));
+    }
+    if bytes[8..HEADER] != key.0 {
+        let other = Key(bytes[8..HEADER].try_into().expect("32 bytes"));
+        return Err(Bad::Damaged(format!(
+            "holds the result of another key ({}): it was copied or renamed into this name",
+            &other.hex()[..16]
+        )));
+    }
+    let (meta, rest) = section(&bytes[HEADER..], "digests and warnings")?;
     let meta = postcard::from_bytes(meta).map_err(|e| Bad::Damaged(format!("has undecodable digests ({e})")))?;
     Ok((meta, rest))
 }

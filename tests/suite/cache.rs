@@ -97,28 +97,38 @@ fn entry_files(cache: &std::path::Path) -> Vec<std::path::PathBuf> {
 }
 
 #[test]
-fn truncated_and_bit_flipped_entries_are_recomputed_with_a_warning() {
-    for damage in ["truncate", "flip"] {
+fn truncated_bit_flipped_extended_and_swapped_entries_are_recomputed_with_a_warning() {
+    for (damage, says) in [
+        ("truncate", "truncated"),
+        ("flip", "checksum"),
+        ("extend", "1 bytes after its payload"),
+        ("swap", "holds the result of another key"),
+    ] {
         let s = Scratch::with_graph(DIAMOND);
         let session = s.session();
         session.run(&s.request(&[], &[]), &s.config("out")).unwrap();
-        for path in entry_files(&s.path(".bssrdf-cache")) {
-            let mut bytes = read(&path);
+        let paths = entry_files(&s.path(".bssrdf-cache"));
+        let originals: Vec<Vec<u8>> = paths.iter().map(|p| read(p)).collect();
+        for (k, path) in paths.iter().enumerate() {
+            let mut bytes = originals[k].clone();
             match damage {
                 "truncate" => bytes.truncate(bytes.len() / 2),
-                _ => {
+                "flip" => {
                     let last = bytes.len() - 1;
                     bytes[last] ^= 0x10;
                 }
+                "extend" => bytes.push(0),
+                // Each entry's file holds another, intact entry: a copy under the wrong name.
+                _ => bytes = originals[(k + 1) % originals.len()].clone(),
             }
-            std::fs::write(&path, bytes).unwrap();
+            std::fs::write(path, bytes).unwrap();
         }
         let run = session.run(&s.request(&[], &[]), &s.config("out2")).unwrap();
         let log = EventLog::of(&run.report);
         // The savers are read first; finding them damaged pulls in their inputs, and so on.
         assert!(!log.corrupt().is_empty(), "{damage}: damage must be detected");
         assert!(
-            run.report.cache_warnings.iter().any(|w| w.contains("recomputing")),
+            run.report.cache_warnings.iter().any(|w| w.contains("recomputing") && w.contains(says)),
             "{damage}: {:?}",
             run.report.cache_warnings
         );

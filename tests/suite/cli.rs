@@ -237,3 +237,32 @@ fn cache_stats_and_gc_report_sizes() {
         .status
         .success());
 }
+
+#[test]
+fn a_damaged_cache_entry_is_reported_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (cache, out) = (tmp.path().join("c"), tmp.path().join("o"));
+    let (o, c) = (out.to_str().unwrap(), cache.to_str().unwrap());
+    assert!(bssrdf(&example_args(o, c), &repo()).status.success());
+    let mut damaged = 0;
+    for shard in std::fs::read_dir(cache.join("objects")).unwrap() {
+        for f in std::fs::read_dir(shard.unwrap().path()).unwrap() {
+            let path = f.unwrap().path();
+            let mut bytes = std::fs::read(&path).unwrap();
+            bytes.push(0);
+            std::fs::write(&path, bytes).unwrap();
+            damaged += 1;
+        }
+    }
+    assert!(damaged > 0);
+    let again = bssrdf(&example_args(o, c), &repo());
+    assert!(again.status.success(), "{}", stderr(&again));
+    let text = stderr(&again);
+    let lines: Vec<&str> = text.lines().filter(|l| l.contains("bytes after its payload")).collect();
+    assert!(!lines.is_empty(), "{text}");
+    // Each damaged entry is named on one line only (not once by the log and again in the summary).
+    let entries: Vec<&str> =
+        lines.iter().filter_map(|l| l.split("cache entry ").nth(1)?.split_whitespace().next()).collect();
+    let unique: std::collections::BTreeSet<&str> = entries.iter().copied().collect();
+    assert_eq!(unique.len(), lines.len(), "a cache warning printed more than once:\n{text}");
+}
