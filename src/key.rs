@@ -8,7 +8,7 @@
 //! | the kind's name | two kinds with equal parameters compute different things |
 //! | the kind's code version | bumped when a kind's output changes for the same inputs |
 //! | every parameter, defaults included, in canonical RON sorted by name | a changed default changes the result as surely as a changed graph |
-//! | for a `path` parameter, the blake3 of the file's bytes (of every file, by relative name, for a folder) instead of the path | moving or touching a file must not rerun anything; editing it must |
+//! | for a `path` parameter, the blake3 of the file's bytes (of every file, by relative name, for a folder) instead of the path; for a `folder` parameter, of the files the kind declares it reads only | moving or touching a file must not rerun anything; editing it must; a file the node never reads (notes beside a capture) must not |
 //! | for each connected input port, sorted: the port's name and the **digest of the value** it reads ([`value_digest`]) | a node reruns exactly when a value it reads changed: when an upstream node reruns and yields the same value, everything below it stays cached (early cutoff) |
 //! | only for a kind that reads upstream warnings (`Node::reads_upstream_warnings`, e.g. `save_report`): its own id, then the id and key of every upstream node in topological order | the warnings it is shown name their nodes, and so may its output; the messages follow from the upstream keys, the ids and their order do not |
 //!
@@ -79,8 +79,8 @@ pub fn plan_prints(plan: &Plan) -> Vec<Fingerprint> {
         .map(|node| {
             let mut params = std::collections::BTreeMap::new();
             for (name, value) in &node.params.values {
-                let text = if node.path_params.contains(name) {
-                    path_param_text(value)
+                let text = if let Some(param) = node.path_params.iter().find(|p| &p.name == name) {
+                    path_param_text(value, param.reads)
                 } else {
                     ron::to_string(value).unwrap_or_default()
                 };
@@ -98,10 +98,14 @@ pub fn plan_prints(plan: &Plan) -> Vec<Fingerprint> {
         .collect()
 }
 
-/// What a path parameter puts in a key: the hash of the file's (or folder's) contents now.
-pub fn path_param_text(value: &ron::Value) -> String {
+/// What a path parameter puts in a key: the hash of the file's (or folder's) contents now;
+/// for a folder of which the node reads only `reads`, of those files only.
+pub fn path_param_text(value: &ron::Value, reads: Option<&[&str]>) -> String {
     match value {
-        ron::Value::String(s) if !s.is_empty() => format!("file:{}", content_hash(Path::new(s))),
+        ron::Value::String(s) if !s.is_empty() => match reads {
+            Some(names) if Path::new(s).is_dir() => format!("files:{}", files_hash(Path::new(s), names)),
+            _ => format!("file:{}", content_hash(Path::new(s))),
+        },
         _ => "file:none".to_string(),
     }
 }
@@ -112,11 +116,11 @@ pub fn path_param_text(value: &ron::Value) -> String {
 pub fn changed_files(node: &crate::validate::PlanNode, print: &Fingerprint) -> Vec<String> {
     node.path_params
         .iter()
-        .filter(|name| {
-            let now = node.params.values.get(*name).map(path_param_text);
-            now.as_ref() != print.params.get(*name)
+        .filter(|param| {
+            let now = node.params.values.get(&param.name).map(|v| path_param_text(v, param.reads));
+            now.as_ref() != print.params.get(&param.name)
         })
-        .cloned()
+        .map(|param| param.name.clone())
         .collect()
 }
 
@@ -222,6 +226,16 @@ fn key_of(print: &Fingerprint) -> Key {
 pub fn content_hash(path: &Path) -> String {
     let mut h = blake3::Hasher::new();
     hash_into(path, Path::new(""), &mut h);
+    h.finalize().to_hex().to_string()
+}
+
+/// blake3 of the files `names` of `folder`, each by name (a missing one as missing), hashed
+/// as [`content_hash`] hashes a folder's entries.
+pub fn files_hash(folder: &Path, names: &[&str]) -> String {
+    let mut h = blake3::Hasher::new();
+    for name in names {
+        hash_entry(&folder.join(name), Path::new(name), &mut h, 1);
+    }
     h.finalize().to_hex().to_string()
 }
 

@@ -27,14 +27,22 @@ pub struct Plan {
     pub dependents: Vec<Vec<usize>>,
 }
 
+/// A parameter naming a file or folder, whose contents enter the key.
+#[derive(Clone, Debug)]
+pub struct PathParam {
+    pub name: String,
+    /// For a folder parameter, the only files of it that the node reads; `None`: all of it.
+    pub reads: Option<&'static [&'static str]>,
+}
+
 pub struct PlanNode {
     pub id: String,
     pub kind: Arc<dyn Node>,
     pub swapped_from: Option<String>,
     /// All parameters, defaults merged, paths resolved.
     pub params: Params,
-    /// Names of the parameters of type path (their contents enter the cache key).
-    pub path_params: Vec<String>,
+    /// The parameters of type path or folder (their contents enter the cache key).
+    pub path_params: Vec<PathParam>,
     /// Input port -> (upstream node index, upstream output port).
     pub inputs: BTreeMap<String, (usize, String)>,
 }
@@ -115,14 +123,15 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
                 ));
                 continue;
             };
-            let string_like = matches!(spec.ty, ParamType::String | ParamType::Path | ParamType::Choice(_));
+            let string_like =
+                matches!(spec.ty, ParamType::String | ParamType::Path | ParamType::Folder(_) | ParamType::Choice(_));
             let checked = spec.ty.check(&decl.value).or_else(|e| match (&decl.raw, string_like) {
                 (Some(raw), true) => spec.ty.check(&ron::Value::String(raw.clone())),
                 _ => Err(e),
             });
             match checked {
                 Ok(mut value) => {
-                    if let (ParamType::Path, ron::Value::String(s)) = (&spec.ty, &value) {
+                    if let (ParamType::Path | ParamType::Folder(_), ron::Value::String(s)) = (&spec.ty, &value) {
                         if !s.is_empty() {
                             let base = match decl.origin {
                                 Origin::File => &graph_dir,
@@ -140,8 +149,14 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
         if let Err(e) = kind.check_params(&params) {
             diags.push(err(doc.pos(n.index, Some("params"), None), format!("node `{}` ({}): {e}", n.id, n.kind)));
         }
-        let path_params =
-            specs.iter().filter(|s| matches!(s.ty, ParamType::Path)).map(|s| s.name.to_string()).collect();
+        let path_params = specs
+            .iter()
+            .filter_map(|s| match s.ty {
+                ParamType::Path => Some(PathParam { name: s.name.to_string(), reads: None }),
+                ParamType::Folder(reads) => Some(PathParam { name: s.name.to_string(), reads: Some(reads) }),
+                _ => None,
+            })
+            .collect();
         planned.push((n, kind.clone(), params, path_params));
     }
 

@@ -206,6 +206,50 @@ pub fn read_rgb(path: &Path) -> Result<Image, NodeError> {
     Ok(Grid::from_vec(width, height, data))
 }
 
+/// Largest radiance accepted in a photo: far above any physical scene in any unit
+/// (sunlight is about 1e7 W sr^-1 m^-2), far enough below f32's range that the estimator's
+/// squared sums of radiance stay finite.
+pub const MAX_RADIANCE: f32 = 1e12;
+
+/// [`read_rgb`] for a photo of radiance: an error if any value exceeds [`MAX_RADIANCE`] or
+/// no value is positive; negative values (a denoiser's or a background subtraction's
+/// undershoot) are set to 0, with a warning that says how many and how negative.
+pub fn read_radiance(path: &Path) -> Result<(Image, Option<String>), NodeError> {
+    let mut image = read_rgb(path)?;
+    let values = || image.data.iter().flatten();
+    let peak = values().cloned().fold(0f32, f32::max);
+    if peak > MAX_RADIANCE {
+        return Err(NodeError::file(
+            path,
+            format!(
+                "has radiance up to {peak:.3e}, above the {MAX_RADIANCE:.0e} the estimator's sums hold; \
+                 scale the image to a sensible exposure first"
+            ),
+        ));
+    }
+    if peak <= 0.0 {
+        return Err(NodeError::file(
+            path,
+            "has no positive radiance (every value is zero or negative): there is no shading to estimate from; \
+             check that it is the right file and its exposure",
+        ));
+    }
+    let negative = values().filter(|v| **v < 0.0).count();
+    let lowest = values().cloned().fold(0f32, f32::min);
+    for v in image.data.iter_mut().flatten() {
+        *v = v.max(0.0);
+    }
+    let warning = (negative > 0).then(|| {
+        format!(
+            "{}: {negative} channel value{} negative (down to {lowest:.3e}, against a brightest value of \
+             {peak:.3e}); radiance cannot be, so they are read as 0. Check how the file was made if that is many",
+            path.display(),
+            if negative == 1 { " is" } else { "s are" },
+        )
+    });
+    Ok((image, warning))
+}
+
 /// An error naming the file, the count and the first (row, col) of non-finite pixels.
 pub fn check_finite(path: &Path, width: usize, finite: impl Iterator<Item = bool>) -> Result<(), NodeError> {
     let mut count = 0usize;

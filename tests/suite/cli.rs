@@ -266,3 +266,34 @@ fn a_damaged_cache_entry_is_reported_once() {
     let unique: std::collections::BTreeSet<&str> = entries.iter().copied().collect();
     assert_eq!(unique.len(), lines.len(), "a cache warning printed more than once:\n{text}");
 }
+
+#[test]
+fn a_file_the_capture_does_not_read_reruns_nothing_and_one_it_reads_reruns_its_readers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let capture = tmp.path().join("capture");
+    std::fs::create_dir(&capture).unwrap();
+    for f in std::fs::read_dir(repo().join("examples/marble-ellipsoid")).unwrap() {
+        let f = f.unwrap();
+        std::fs::copy(f.path(), capture.join(f.file_name())).unwrap();
+    }
+    let (cache, out) = (tmp.path().join("c"), tmp.path().join("o"));
+    let dir_set = format!("capture.dir=\"{}\"", capture.display());
+    let args = ["run", "graphs/controlled.ron", "--set", &dir_set, "--out", out.to_str().unwrap()];
+    let run = |extra: &[&str]| {
+        let mut all: Vec<&str> = args.to_vec();
+        all.extend(["--cache-dir", cache.to_str().unwrap()]);
+        all.extend(extra);
+        let o = bssrdf(&all, &repo());
+        assert!(o.status.success(), "{}", stderr(&o));
+        let run: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("run.json")).unwrap()).unwrap();
+        run["nodes"].as_array().unwrap().iter().filter(|n| n["status"] == "ran").count()
+    };
+    assert!(run(&[]) > 0);
+    std::fs::write(capture.join("notes.txt"), "taken on a cloudy day").unwrap();
+    std::fs::create_dir(capture.join("old-renders")).unwrap();
+    assert_eq!(run(&[]), 0, "a file the capture never reads reran nodes");
+    let mut case = std::fs::read_to_string(capture.join("case.json")).unwrap();
+    case = case.replacen('{', "{\n  \"note\": \"edited\",", 1);
+    std::fs::write(capture.join("case.json"), case).unwrap();
+    assert!(run(&[]) > 0, "an edited case.json reran nothing");
+}

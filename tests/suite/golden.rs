@@ -326,7 +326,8 @@ fn measure() -> Table {
     let store = Store::open(tmp.path().join("cache")).unwrap();
     let mut table = Table::new();
     let written = tmp.path().join("written");
-    for (label, graph, sets, swaps) in runs(&extra, &written.join("small")) {
+    // Each run has an output folder of its own: a run replaces the files of the one before.
+    for (label, graph, sets, swaps) in runs(&extra, &written.join("make-small").join("small")) {
         let mut plan = session.plan(&session.request(&graph, &sets, &swaps)).unwrap_or_else(|e| panic!("{label}: {e}"));
         // Every port of every node is a target, so every value is here to summarise.
         plan.targets = plan
@@ -337,7 +338,7 @@ fn measure() -> Table {
             .collect();
         let out =
             run(&plan, &RunOptions { store: Some(&store), progress: false }).unwrap_or_else(|e| panic!("{label}: {e}"));
-        bssrdf::session::write_outputs(&plan, &out.report, &out.targets, &written).unwrap();
+        bssrdf::session::write_outputs(&plan, &out.report, &out.targets, &written.join(&label)).unwrap();
         for (i, node) in plan.nodes.iter().enumerate() {
             let ports: Vec<String> = out
                 .targets

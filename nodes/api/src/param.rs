@@ -22,6 +22,10 @@ pub enum ParamType {
     /// path is resolved against the graph file's folder (or the working directory for
     /// `--set`) before the node sees it. The empty string means "none".
     Path,
+    /// A folder of which the node reads only the files named (relative to it): those files'
+    /// contents enter the key, so anything else in the folder (notes, other renders) changes
+    /// nothing. Resolved like [`ParamType::Path`].
+    Folder(&'static [&'static str]),
     /// One of a fixed set of strings.
     Choice(&'static [&'static str]),
     /// Three numbers, written `(x, y, z)`.
@@ -38,6 +42,7 @@ impl ParamType {
             ParamType::Float => "float".into(),
             ParamType::String => "string".into(),
             ParamType::Path => "path".into(),
+            ParamType::Folder(_) => "folder".into(),
             ParamType::Choice(options) => {
                 format!("one of {}", options.iter().map(|o| format!("\"{o}\"")).collect::<Vec<_>>().join(", "))
             }
@@ -61,7 +66,7 @@ impl ParamType {
             ParamType::Bool => matches!(value, V::Bool(_)).then(|| value.clone()).ok_or_else(wrong),
             ParamType::Int => is_int(value).then(|| value.clone()).ok_or_else(wrong),
             ParamType::Float => number(value).map(|x| V::Number(ron::value::Number::from(x))).ok_or_else(wrong),
-            ParamType::String | ParamType::Path => {
+            ParamType::String | ParamType::Path | ParamType::Folder(_) => {
                 matches!(value, V::String(_)).then(|| value.clone()).ok_or_else(wrong)
             }
             ParamType::Choice(options) => match value {
@@ -124,6 +129,10 @@ impl ParamSpec {
     }
     pub fn path(name: &'static str, doc: &'static str) -> Self {
         ParamSpec { name, ty: ParamType::Path, default: ron::Value::String(String::new()), doc }
+    }
+    /// A folder parameter ([`ParamType::Folder`]) of which the node reads only `reads`.
+    pub fn folder(name: &'static str, reads: &'static [&'static str], doc: &'static str) -> Self {
+        ParamSpec { name, ty: ParamType::Folder(reads), default: ron::Value::String(String::new()), doc }
     }
     pub fn choice(
         name: &'static str,

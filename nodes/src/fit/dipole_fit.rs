@@ -65,8 +65,8 @@ impl Node for DipoleFit {
 
     fn version(&self) -> u32 {
         // 8: a system without projection and a coefficient on its search bound are warnings;
-        // 9: a poor fit is one too.
-        bssrdf_api::compose_version(9, &[crate::optics::VERSION, crate::solve::normal::VERSION])
+        // 9: a poor fit is one too; 10: a fit that explains nothing is an error.
+        bssrdf_api::compose_version(10, &[crate::optics::VERSION, crate::solve::normal::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -158,6 +158,18 @@ impl Node for DipoleFit {
             })
             .collect::<Result<_, NodeError>>()?;
 
+        if let Some((c, f)) = fits.iter().enumerate().find(|(_, f)| !(f.residual <= NO_FIT)) {
+            return Err(NodeError::input(
+                "profile",
+                format!(
+                    "channel {}: the best dipole explains almost none of the profile (relative RMS of the fit {:.0} \
+                     %), so it is not a diffusion profile: check the image (its radiance, its exposure) and the \
+                     solve's diagnostics before trusting anything made from it",
+                    channel_name(c),
+                    100.0 * f.residual
+                ),
+            ));
+        }
         for (c, f) in fits.iter().enumerate() {
             for warning in bound_warnings(c, f, profile.unit.as_str()) {
                 ctx.warn(warning);
@@ -281,6 +293,10 @@ enum End {
 
 /// A fit whose relative residual exceeds this is reported as poor.
 const POOR_FIT: f64 = 0.1;
+
+/// A fit whose relative residual exceeds this explains nothing: an error, so that nothing
+/// (no export) is made from it.
+const NO_FIT: f64 = 0.9;
 
 /// What the user is told about channel `c` of a fit whose coefficient rests on the end of
 /// its search range: the data do not determine it.
@@ -1205,6 +1221,23 @@ mod tests {
         let (_, none) =
             crate::fit::test_util::run_warned(&DipoleFit, &[], vec![("profile", Value::Profile(profile))]).unwrap();
         assert!(none.iter().all(|w| !w.contains("input `system`")), "{none:?}");
+    }
+
+    #[test]
+    fn a_profile_no_dipole_explains_is_an_error_not_a_result() {
+        // All the energy far out, none near: a ring, not a diffusion profile (what an image of
+        // negative or absurd radiance solves to).
+        let n = 96;
+        let knots: Vec<f64> = (0..n).map(|k| 30.0 * k as f64 / (n - 1) as f64).collect();
+        let values: Vec<f64> = knots.iter().map(|&r| if (24.0..26.0).contains(&r) { 1.0 } else { 0.0 }).collect();
+        let slopes = vec![0.0; n];
+        let curve = HermiteCurve { knots, values, slopes };
+        let channels = (0..3).map(|_| ChannelProfile { smooth: Some(curve.clone()), ..Default::default() }).collect();
+        let profile = Profile { unit: DistanceUnit::Mm, channels };
+        let err = crate::fit::test_util::run_warned(&DipoleFit, &[], vec![("profile", Value::Profile(profile))])
+            .unwrap_err()
+            .message;
+        assert!(err.contains("explains almost none of the profile"), "{err}");
     }
 
     #[test]

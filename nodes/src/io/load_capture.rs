@@ -32,6 +32,11 @@ impl P {
 /// Image files tried in order: the first present is the photograph.
 pub(crate) const IMAGE_FILES: [&str; 3] = ["image.exr", "image.hdr", "image.png"];
 
+/// Every file of a capture folder this node may read: only these enter its key, so other
+/// files in the folder (notes, raw renders) do not rerun anything.
+const CAPTURE_FILES: [&str; 7] =
+    ["case.json", IMAGE_FILES[0], IMAGE_FILES[1], IMAGE_FILES[2], "matte.png", "depth.exr", "normal.exr"];
+
 const CASE_FIELDS: &str = "light_direction_towards_light, light_irradiance, mm_per_pixel, eta";
 
 /// Everything a capture folder holds, checked for consistency.
@@ -52,6 +57,14 @@ pub(crate) struct Case {
     pub mm_per_pixel: f64,
     pub eta: f64,
 }
+
+/// The pixel sizes a capture may have, in mm: far outside them the distances of Eq. 3 are
+/// a unit mistake, and their squares leave the range the estimator sums in.
+const MM_PER_PIXEL_RANGE: std::ops::RangeInclusive<f64> = 1e-4..=100.0;
+
+/// The largest light irradiance accepted: beyond it the radiance the model predicts leaves
+/// the estimator's single-precision range.
+const MAX_IRRADIANCE: f64 = 1e6;
 
 fn field<'a>(path: &Path, json: &'a Json, name: &str) -> Result<&'a Json, NodeError> {
     json.get(name).filter(|v| !v.is_null()).ok_or_else(|| {
@@ -97,14 +110,39 @@ pub(crate) fn parse_case(path: &Path, text: &str) -> Result<Case, NodeError> {
         Some(x) => Some([x; 3]),
         None => numbers::<3>(v),
     }
-    .filter(|e| e.iter().all(|x| x.is_finite() && *x >= 0.0) && e.iter().any(|x| *x > 0.0))
-    .ok_or_else(|| invalid(path, name, "a positive number or [r, g, b] of non-negative numbers", v))?;
+    .filter(|e| e.iter().all(|x| x.is_finite() && (0.0..=MAX_IRRADIANCE).contains(x)) && e.iter().any(|x| *x > 0.0))
+    .ok_or_else(|| {
+        invalid(
+            path,
+            name,
+            &format!("a positive number or [r, g, b] of non-negative numbers, at most {MAX_IRRADIANCE:.0e}"),
+            v,
+        )
+    })?;
+    let mm_per_pixel = positive(path, &json, "mm_per_pixel")?;
+    if !(MM_PER_PIXEL_RANGE.contains(&mm_per_pixel)) {
+        return Err(invalid(
+            path,
+            "mm_per_pixel",
+            &format!(
+                "the size of a pixel on the object in mm, between {} (a tenth of a micrometre) and {} (ten \
+                 centimetres)",
+                MM_PER_PIXEL_RANGE.start(),
+                MM_PER_PIXEL_RANGE.end()
+            ),
+            &json["mm_per_pixel"],
+        ));
+    }
+    let eta = positive(path, &json, "eta")?;
+    if let Some(problem) = crate::optics::eta_problem(eta) {
+        return Err(NodeError::file(path, format!("field `eta`: {problem}")));
+    }
     Ok(Case {
         // A unit vector is kept as written, so a saved capture reads back bit-identically.
         direction: if (len - 1.0).abs() < 1e-12 { d } else { d.map(|x| x / len) },
         irradiance,
-        mm_per_pixel: positive(path, &json, "mm_per_pixel")?,
-        eta: positive(path, &json, "eta")?,
+        mm_per_pixel,
+        eta,
     })
 }
 
@@ -137,9 +175,11 @@ pub(crate) fn read_capture_warned(dir: &Path) -> Result<(Capture, Vec<String>), 
             IMAGE_FILES.join(", ")
         ))
     })?;
-    let image = imageio::read_rgb(&image_path)?;
-    let warnings: Vec<String> =
-        imageio::eight_bit_warning(&image_path, "parameter `dir`: the capture's image").into_iter().collect();
+    let (image, negative) = imageio::read_radiance(&image_path)?;
+    let warnings: Vec<String> = imageio::eight_bit_warning(&image_path, "parameter `dir`: the capture's image")
+        .into_iter()
+        .chain(negative)
+        .collect();
     let size = (image.width, image.height);
     let reference = format!("the image {}", image_path.display());
 
@@ -211,8 +251,9 @@ impl Node for LoadCapture {
          needs a normal. An 8-bit image.png is decoded from sRGB, with a warning."
     }
     fn version(&self) -> u32 {
-        // 2: an 8-bit image is a warning of the result.
-        bssrdf_api::compose_version(2, &[crate::imageio::VERSION])
+        // 2: an 8-bit image is a warning of the result. 3: negative radiance is read as 0
+        // with a warning; case.json's pixel size, irradiance and eta are held to physical ranges.
+        bssrdf_api::compose_version(3, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![]
@@ -227,7 +268,7 @@ impl Node for LoadCapture {
         ]
     }
     fn params(&self) -> Vec<ParamSpec> {
-        vec![ParamSpec::path("dir", "the capture folder")]
+        vec![ParamSpec::folder("dir", &CAPTURE_FILES, "the capture folder")]
     }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
         super::decode::<P>(params)?.check().map(|_| ())
@@ -319,6 +360,28 @@ mod tests {
         std::fs::remove_file(tmp.path().join("case.json")).unwrap();
         let err = load(tmp.path()).unwrap_err().message;
         assert!(err.contains("has no case.json") && err.contains("mm_per_pixel") && err.contains("eta"), "{err}");
+    }
+
+    #[test]
+    fn values_outside_physical_ranges_are_errors_at_case_json() {
+        let p = Path::new("x/case.json");
+        for (irradiance, mm, eta, says) in [
+            ("1", "1e300", "1.3", "`mm_per_pixel` must be the size of a pixel"),
+            ("1", "1e-9", "1.3", "`mm_per_pixel` must be the size of a pixel"),
+            (
+                "1e300",
+                "0.1",
+                "1.3",
+                "`light_irradiance` must be a positive number or [r, g, b] of non-negative numbers, at most 1e6",
+            ),
+            ("1", "0.1", "0.5", "field `eta`: the relative index of refraction must be in [1, 3]"),
+        ] {
+            let text = format!(
+                r#"{{"light_direction_towards_light":[0,0,1],"light_irradiance":{irradiance},"mm_per_pixel":{mm},"eta":{eta}}}"#
+            );
+            let err = parse_case(p, &text).unwrap_err().message;
+            assert!(err.contains("case.json") && err.contains(says), "{text}: {err}");
+        }
     }
 
     #[test]

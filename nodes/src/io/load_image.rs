@@ -29,11 +29,12 @@ impl Node for LoadImage {
         "Load a photograph as linear RGB radiance. OpenEXR (channels R, G, B) and Radiance .hdr \
          are taken as linear; PNG and JPEG are decoded from sRGB, with a warning, since 8-bit \
          input clips highlights and quantises the faint tails the profile is estimated from (the \
-         paper uses RGBE for that reason). Alpha is ignored; NaN or infinite pixels are an error."
+         paper uses RGBE for that reason). Alpha is ignored; NaN or infinite pixels, an image with no positive \
+         value and values above 1e12 are errors; negative values are read as 0, with a warning."
     }
     fn version(&self) -> u32 {
-        // 2: 8-bit input is a warning of the result.
-        bssrdf_api::compose_version(2, &[crate::imageio::VERSION])
+        // 2: 8-bit input is a warning of the result. 3: negative radiance is read as 0 with a warning.
+        bssrdf_api::compose_version(3, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![]
@@ -49,8 +50,8 @@ impl Node for LoadImage {
     }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
         let path = ctx.params::<P>()?.path()?;
-        let image = imageio::read_rgb(&path)?;
-        if let Some(warning) = imageio::eight_bit_warning(&path, "parameter `path`: the image") {
+        let (image, negative) = imageio::read_radiance(&path)?;
+        for warning in imageio::eight_bit_warning(&path, "parameter `path`: the image").into_iter().chain(negative) {
             ctx.warn(warning);
         }
         Ok(Outputs::from([("image".to_string(), Value::from(image))]))
@@ -123,5 +124,31 @@ mod tests {
         std::fs::write(&path, imageio::encode_rgb_exr(&img).unwrap()).unwrap();
         let err = run(&LoadImage, &[("path", s(path.to_str().unwrap()))], vec![]).unwrap_err().message;
         assert!(err.contains("nan.exr") && err.contains("1 pixel is") && err.contains("(row 1, col 2)"), "{err}");
+    }
+
+    #[test]
+    fn negative_values_are_read_as_zero_with_a_warning_and_absurd_images_are_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, img: &bssrdf_api::Image| {
+            let path = dir.path().join(name);
+            std::fs::write(&path, imageio::encode_rgb_exr(img).unwrap()).unwrap();
+            path
+        };
+        let mut img = Grid::filled(4, 3, [0.5f32; 3]);
+        img.data[5] = [-0.25, 0.5, 0.5];
+        let path = write("undershoot.exr", &img);
+        let (out, warnings) = run_warned(&LoadImage, &[("path", s(path.to_str().unwrap()))], vec![]).unwrap();
+        assert_eq!(image(&out).data[5], [0.0, 0.5, 0.5]);
+        assert!(warnings.len() == 1 && warnings[0].contains("1 channel value is negative"), "{warnings:?}");
+
+        for (name, value, says) in [
+            ("negative.exr", -1.0f32, "no positive radiance"),
+            ("black.exr", 0.0, "no positive radiance"),
+            ("huge.exr", 1e37, "above the 1e12"),
+        ] {
+            let path = write(name, &Grid::filled(4, 3, [value; 3]));
+            let err = run(&LoadImage, &[("path", s(path.to_str().unwrap()))], vec![]).unwrap_err().message;
+            assert!(err.contains(name) && err.contains(says), "{name}: {err}");
+        }
     }
 }
