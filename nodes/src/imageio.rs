@@ -81,30 +81,83 @@ pub fn linear_to_srgb8(l: f32) -> u8 {
     (linear_to_srgb(l) * 255.0 + 0.5) as u8
 }
 
-/// The most pixels an image file may have: 64 million (an 8000 x 8000 photo) take about
-/// 0.8 GB as linear RGB, and the estimate works on a downscaled copy anyway. A larger header
-/// (a small file can claim any size) is an error before any pixel is decoded.
+/// The default of the loaders' pixel budget (`max_megapixels`): 64 million pixels (an 8000 x
+/// 8000 photo) take about 0.8 GB as linear RGB, and the estimate works on a downscaled copy
+/// anyway. A larger header (a small file can claim any size) is an error before any pixel is
+/// decoded.
 pub const MAX_PIXELS: u64 = 64 << 20;
 
-/// An error unless a `width` x `height` image is within [`MAX_PIXELS`].
-pub fn check_pixel_count(path: &Path, width: u64, height: u64) -> Result<(), NodeError> {
-    match width.checked_mul(height) {
-        Some(n) if n <= MAX_PIXELS => Ok(()),
-        _ => Err(NodeError::file(
-            path,
-            format!(
-                "its header says {width} x {height} pixels, more than the {} million this tool reads;                  downscale the image (the estimate works at about 200 pixels across the object)",
-                MAX_PIXELS >> 20
-            ),
-        )),
+/// The most pixels a reader decodes from one file; checked against the file's header before
+/// anything is allocated, and held to by the decoder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Budget {
+    pub pixels: u64,
+}
+
+impl Default for Budget {
+    fn default() -> Self {
+        Budget { pixels: MAX_PIXELS }
+    }
+}
+
+impl Budget {
+    /// The loaders' parameter of that name and its documentation.
+    pub const PARAM: &'static str = "max_megapixels";
+    /// The largest budget a loader takes: 4096 million pixels.
+    pub const MAX_MEGAPIXELS: f64 = 4096.0;
+
+    /// The loaders' parameter: their budget in million pixels.
+    pub fn param() -> bssrdf_api::ParamSpec {
+        bssrdf_api::ParamSpec::float(
+            Self::PARAM,
+            (MAX_PIXELS >> 20) as f64,
+            "the most pixels (in millions) read from one file; a file whose header claims more is refused before \
+             anything is decoded. Raise it for a larger photo if the machine has the memory",
+        )
+    }
+
+    /// A budget of `megapixels` million pixels (2^20), checked as the parameter
+    /// [`Budget::PARAM`].
+    pub fn megapixels(megapixels: f64) -> Result<Budget, NodeError> {
+        if !(megapixels.is_finite() && megapixels >= 1.0 && megapixels <= Self::MAX_MEGAPIXELS) {
+            return Err(NodeError::param(
+                Self::PARAM,
+                format!("must be between 1 and {} (million pixels), got {megapixels}", Self::MAX_MEGAPIXELS),
+            ));
+        }
+        Ok(Budget { pixels: (megapixels * (1u64 << 20) as f64) as u64 })
+    }
+
+    /// An error unless a `width` x `height` image is within the budget.
+    pub fn check(&self, path: &Path, width: u64, height: u64) -> Result<(), NodeError> {
+        match width.checked_mul(height) {
+            Some(n) if n <= self.pixels => Ok(()),
+            _ => Err(NodeError::file(
+                path,
+                format!(
+                    "its header says {width} x {height} pixels, more than the {} million this node reads (its \
+                     parameter `{}`); raise that parameter if the machine has the memory (about 12 bytes a pixel), \
+                     or downscale the image first: the estimate works at about 200 pixels across the object",
+                    self.pixels as f64 / (1u64 << 20) as f64,
+                    Self::PARAM
+                ),
+            )),
+        }
+    }
+
+    /// Limits for `image`'s decoders: the budget's pixels in 16-bit RGBA, and some headroom.
+    fn decode_limits(&self) -> image::Limits {
+        let mut limits = image::Limits::default();
+        limits.max_alloc = Some(self.pixels.saturating_mul(8).saturating_add(64 << 20));
+        limits
     }
 }
 
 /// Decode an image file with `image`, reporting failures against the file. The size in the
 /// header is checked first, and the decoder may allocate no more than that size implies.
-fn decode(path: &Path, format: ImageFormat) -> Result<DynamicImage, NodeError> {
+fn decode(path: &Path, format: ImageFormat, budget: Budget) -> Result<DynamicImage, NodeError> {
     if format == ImageFormat::Hdr {
-        return decode_hdr(path);
+        return decode_hdr(path, budget);
     }
     let open = || {
         let file = std::fs::File::open(path).map_err(|e| NodeError::file(path, format!("cannot open: {e}")))?;
@@ -112,22 +165,15 @@ fn decode(path: &Path, format: ImageFormat) -> Result<DynamicImage, NodeError> {
     };
     let (w, h) =
         open()?.into_dimensions().map_err(|e| NodeError::file(path, format!("cannot decode as {format:?}: {e}")))?;
-    check_pixel_count(path, w as u64, h as u64)?;
+    budget.check(path, w as u64, h as u64)?;
     let mut reader = open()?;
-    reader.limits(decode_limits());
+    reader.limits(budget.decode_limits());
     reader.decode().map_err(|e| NodeError::file(path, format!("cannot decode as {format:?}: {e}")))
-}
-
-/// Limits for `image`'s decoders: the pixel count of [`MAX_PIXELS`], in 16-bit RGBA.
-fn decode_limits() -> image::Limits {
-    let mut limits = image::Limits::default();
-    limits.max_alloc = Some(MAX_PIXELS * 8 + (64 << 20));
-    limits
 }
 
 /// Radiance files open with `#?` and the writing program's name (`#?RADIANCE`, `#?RGBE`,
 /// ...), but `image` accepts only `#?RADIANCE`, so any other name is rewritten first.
-fn decode_hdr(path: &Path) -> Result<DynamicImage, NodeError> {
+fn decode_hdr(path: &Path, budget: Budget) -> Result<DynamicImage, NodeError> {
     let mut bytes = std::fs::read(path).map_err(|e| NodeError::file(path, format!("cannot open: {e}")))?;
     const SIGNATURE: &[u8] = b"#?RADIANCE";
     if bytes.starts_with(b"#?") && !bytes.starts_with(SIGNATURE) {
@@ -137,21 +183,26 @@ fn decode_hdr(path: &Path) -> Result<DynamicImage, NodeError> {
     let (w, h) = image::ImageReader::with_format(Cursor::new(&bytes), ImageFormat::Hdr)
         .into_dimensions()
         .map_err(|e| NodeError::file(path, format!("cannot decode as Radiance HDR: {e}")))?;
-    check_pixel_count(path, w as u64, h as u64)?;
+    budget.check(path, w as u64, h as u64)?;
     let mut reader = image::ImageReader::with_format(Cursor::new(bytes), ImageFormat::Hdr);
-    reader.limits(decode_limits());
+    reader.limits(budget.decode_limits());
     reader.decode().map_err(|e| NodeError::file(path, format!("cannot decode as Radiance HDR: {e}")))
 }
 
 /// Channel names of the first layer of an EXR file.
 pub fn exr_channel_names(path: &Path) -> Result<Vec<String>, NodeError> {
+    exr_channel_names_within(path, Budget::default())
+}
+
+/// [`exr_channel_names`], with every layer's size checked against `budget`.
+pub fn exr_channel_names_within(path: &Path, budget: Budget) -> Result<Vec<String>, NodeError> {
     let meta = exr::meta::MetaData::read_from_file(path, false)
         .map_err(|e| NodeError::file(path, format!("not a readable OpenEXR file: {e}")))?;
     let header = meta.headers.first().ok_or_else(|| NodeError::file(path, "OpenEXR file has no layer"))?;
     for h in &meta.headers {
         let (display, data) = (h.shared_attributes.display_window.size, h.layer_size);
-        check_pixel_count(path, display.width() as u64, display.height() as u64)?;
-        check_pixel_count(path, data.width() as u64, data.height() as u64)?;
+        budget.check(path, display.width() as u64, display.height() as u64)?;
+        budget.check(path, data.width() as u64, data.height() as u64)?;
     }
     Ok(header.channels.list.iter().map(|c| c.name.to_string()).collect())
 }
@@ -177,9 +228,14 @@ pub fn eight_bit_warning(path: &Path, what: &str) -> Option<String> {
 /// reading a photo reports with [`eight_bit_warning`]. Alpha is ignored. Non-finite pixels
 /// are an error.
 pub fn read_rgb(path: &Path) -> Result<Image, NodeError> {
+    read_rgb_within(path, Budget::default())
+}
+
+/// [`read_rgb`] of a file within `budget`.
+pub fn read_rgb_within(path: &Path, budget: Budget) -> Result<Image, NodeError> {
     let format = RgbFormat::from_path(path)?;
     if format == RgbFormat::Exr {
-        let names = exr_channel_names(path)?;
+        let names = exr_channel_names_within(path, budget)?;
         let missing: Vec<&str> = ["R", "G", "B"].into_iter().filter(|c| !names.iter().any(|n| n == c)).collect();
         if !missing.is_empty() {
             return Err(NodeError::file(
@@ -193,10 +249,14 @@ pub fn read_rgb(path: &Path) -> Result<Image, NodeError> {
             ));
         }
     }
-    let decoded = decode(path, format.image_format())?;
-    let rgb = decoded.to_rgb32f();
+    let decoded = decode(path, format.image_format(), budget)?;
+    // Converted in place where the decoder already gave f32 RGB (EXR, HDR), and the decoded
+    // copy dropped as soon as it is converted: at most two full-size copies at once.
+    let rgb = decoded.into_rgb32f();
     let (width, height) = (rgb.width() as usize, rgb.height() as usize);
-    let mut data: Vec<[f32; 3]> = rgb.pixels().map(|p| p.0).collect();
+    let raw = rgb.into_raw();
+    let mut data: Vec<[f32; 3]> = raw.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
+    drop(raw);
     if format.is_ldr() {
         for p in &mut data {
             *p = p.map(srgb_to_linear);
@@ -214,8 +274,8 @@ pub const MAX_RADIANCE: f32 = 1e12;
 /// [`read_rgb`] for a photo of radiance: an error if any value exceeds [`MAX_RADIANCE`] or
 /// no value is positive; negative values (a denoiser's or a background subtraction's
 /// undershoot) are set to 0, with a warning that says how many and how negative.
-pub fn read_radiance(path: &Path) -> Result<(Image, Option<String>), NodeError> {
-    let mut image = read_rgb(path)?;
+pub fn read_radiance(path: &Path, budget: Budget) -> Result<(Image, Option<String>), NodeError> {
+    let mut image = read_rgb_within(path, budget)?;
     let values = || image.data.iter().flatten();
     let peak = values().cloned().fold(0f32, f32::max);
     if peak > MAX_RADIANCE {
@@ -291,8 +351,13 @@ pub enum MatteChannel {
 /// Coverage is the stored value normalised to [0, 1] with no transfer function: mattes
 /// hold fractions, not colours.
 pub fn read_mask(path: &Path, channel: MatteChannel, threshold: f32) -> Result<Mask, NodeError> {
+    read_mask_within(path, channel, threshold, Budget::default())
+}
+
+/// [`read_mask`] of a file within `budget`.
+pub fn read_mask_within(path: &Path, channel: MatteChannel, threshold: f32, budget: Budget) -> Result<Mask, NodeError> {
     let format = RgbFormat::from_path(path)?;
-    let decoded = decode(path, format.image_format())?;
+    let decoded = decode(path, format.image_format(), budget)?;
     let rgba = decoded.to_rgba32f();
     let (width, height) = (rgba.width() as usize, rgba.height() as usize);
     let has_alpha = decoded.color().has_alpha();
@@ -327,7 +392,12 @@ pub fn read_mask(path: &Path, channel: MatteChannel, threshold: f32) -> Result<M
 /// `image` only reads RGB(A) EXR. The data window is placed in the display window, as
 /// `image` does for RGB files, so depth and colour grids of one capture line up.
 pub fn read_single_channel_exr(path: &Path) -> Result<ScalarMap, NodeError> {
-    exr_channel_names(path)?;
+    read_single_channel_exr_within(path, Budget::default())
+}
+
+/// [`read_single_channel_exr`] of a file within `budget`.
+pub fn read_single_channel_exr_within(path: &Path, budget: Budget) -> Result<ScalarMap, NodeError> {
+    exr_channel_names_within(path, budget)?;
     let img = exr::prelude::read_first_flat_layer_from_file(path)
         .map_err(|e| NodeError::file(path, format!("not a readable OpenEXR file: {e}")))?;
     let layer = &img.layer_data;
@@ -459,11 +529,22 @@ mod tests {
         std::fs::write(&path, png_header_only(16384, 16384)).unwrap();
         for err in [read_rgb(&path).unwrap_err(), read_mask(&path, MatteChannel::Auto, 0.5).unwrap_err()] {
             assert!(err.message.contains("16384 x 16384") && err.message.contains("64 million"), "{}", err.message);
+            assert!(err.message.contains("parameter `max_megapixels`"), "{}", err.message);
         }
         // A small claimed size gets as far as the missing pixel data.
         std::fs::write(&path, png_header_only(64, 64)).unwrap();
         let err = read_rgb(&path).unwrap_err().message;
         assert!(err.contains("cannot decode"), "{err}");
+        // The budget is the loaders' parameter: 1.1 million pixels are refused under one million
+        // and read (here: as far as the missing pixel data) under two.
+        std::fs::write(&path, png_header_only(1100, 1000)).unwrap();
+        let small = Budget::megapixels(1.0).unwrap();
+        assert!(read_rgb_within(&path, small).unwrap_err().message.contains("more than the 1 million"));
+        let err = read_rgb_within(&path, Budget::megapixels(2.0).unwrap()).unwrap_err().message;
+        assert!(err.contains("cannot decode"), "{err}");
+        for bad in [0.5, f64::NAN, 1e9] {
+            assert!(Budget::megapixels(bad).unwrap_err().message.contains("max_megapixels"));
+        }
     }
 
     fn groundtruth(case: &str) -> Option<std::path::PathBuf> {

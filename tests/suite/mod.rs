@@ -3,6 +3,7 @@ mod cache;
 mod cli;
 mod controlled;
 mod failures;
+mod fuzz;
 mod golden;
 mod relight;
 mod report;

@@ -17,6 +17,7 @@ pub struct LoadCapture;
 #[derive(Deserialize)]
 struct P {
     dir: String,
+    max_megapixels: f64,
 }
 
 impl P {
@@ -149,11 +150,11 @@ pub(crate) fn parse_case(path: &Path, text: &str) -> Result<Case, NodeError> {
 /// Read and check a capture folder.
 #[cfg(test)]
 pub(crate) fn read_capture(dir: &Path) -> Result<Capture, NodeError> {
-    read_capture_warned(dir).map(|(capture, _)| capture)
+    read_capture_warned(dir, imageio::Budget::default()).map(|(capture, _)| capture)
 }
 
 /// Read and check a capture folder; with the warnings about what was read.
-pub(crate) fn read_capture_warned(dir: &Path) -> Result<(Capture, Vec<String>), NodeError> {
+pub(crate) fn read_capture_warned(dir: &Path, budget: imageio::Budget) -> Result<(Capture, Vec<String>), NodeError> {
     if !dir.is_dir() {
         return Err(NodeError::file(dir, "is not a capture folder (no such directory)"));
     }
@@ -175,7 +176,7 @@ pub(crate) fn read_capture_warned(dir: &Path) -> Result<(Capture, Vec<String>), 
             IMAGE_FILES.join(", ")
         ))
     })?;
-    let (image, negative) = imageio::read_radiance(&image_path)?;
+    let (image, negative) = imageio::read_radiance(&image_path, budget)?;
     let warnings: Vec<String> = imageio::eight_bit_warning(&image_path, "parameter `dir`: the capture's image")
         .into_iter()
         .chain(negative)
@@ -185,16 +186,16 @@ pub(crate) fn read_capture_warned(dir: &Path) -> Result<(Capture, Vec<String>), 
 
     let matte_path = dir.join("matte.png");
     require(&matte_path, "the object matte (white on black)")?;
-    let matte = super::read_checked_matte(&matte_path, MatteChannel::Auto, 0.5, Some((&reference, size)))?;
+    let matte = super::read_checked_matte(&matte_path, MatteChannel::Auto, 0.5, Some((&reference, size)), budget)?;
 
     let depth_path = dir.join("depth.exr");
     require(&depth_path, "the front depth in mm (one channel)")?;
-    let depth = imageio::read_single_channel_exr(&depth_path)?;
+    let depth = imageio::read_single_channel_exr_within(&depth_path, budget)?;
     super::check_size(&depth_path, "depth map", (depth.width, depth.height), &reference, size)?;
 
     let normal_path = dir.join("normal.exr");
     require(&normal_path, "the unit normals (R, G, B = x, y, z)")?;
-    let normals = imageio::read_rgb(&normal_path)?;
+    let normals = imageio::read_rgb_within(&normal_path, budget)?;
     super::check_size(&normal_path, "normal map", (normals.width, normals.height), &reference, size)?;
     check_normals_on_matte(&normal_path, &normals, &matte)?;
 
@@ -268,14 +269,17 @@ impl Node for LoadCapture {
         ]
     }
     fn params(&self) -> Vec<ParamSpec> {
-        vec![ParamSpec::folder("dir", &CAPTURE_FILES, "the capture folder")]
+        vec![ParamSpec::folder("dir", &CAPTURE_FILES, "the capture folder"), imageio::Budget::param()]
     }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
-        super::decode::<P>(params)?.check().map(|_| ())
+        let p = super::decode::<P>(params)?;
+        imageio::Budget::megapixels(p.max_megapixels)?;
+        p.check().map(|_| ())
     }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-        let dir = ctx.params::<P>()?.check()?;
-        let (c, warnings) = read_capture_warned(&dir)?;
+        let p = ctx.params::<P>()?;
+        let dir = p.check()?;
+        let (c, warnings) = read_capture_warned(&dir, imageio::Budget::megapixels(p.max_megapixels)?)?;
         for warning in warnings {
             ctx.warn(warning);
         }

@@ -11,6 +11,7 @@ pub struct LoadDepth;
 #[derive(Deserialize)]
 struct P {
     path: String,
+    max_megapixels: f64,
 }
 
 impl P {
@@ -38,14 +39,17 @@ impl Node for LoadDepth {
         vec![PortSpec::output("depth", ValueType::ScalarMap, "z of the front surface per pixel")]
     }
     fn params(&self) -> Vec<ParamSpec> {
-        vec![ParamSpec::path("path", "a single-channel .exr file")]
+        vec![ParamSpec::path("path", "a single-channel .exr file"), imageio::Budget::param()]
     }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
-        super::decode::<P>(params)?.check().map(|_| ())
+        let p = super::decode::<P>(params)?;
+        imageio::Budget::megapixels(p.max_megapixels)?;
+        p.check().map(|_| ())
     }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-        let path = ctx.params::<P>()?.check()?;
-        let depth = imageio::read_single_channel_exr(&path)?;
+        let p = ctx.params::<P>()?;
+        let path = p.check()?;
+        let depth = imageio::read_single_channel_exr_within(&path, imageio::Budget::megapixels(p.max_megapixels)?)?;
         Ok(Outputs::from([("depth".to_string(), Value::from(depth))]))
     }
 }

@@ -11,6 +11,7 @@ pub struct LoadImage;
 #[derive(Deserialize)]
 struct P {
     path: String,
+    max_megapixels: f64,
 }
 
 impl P {
@@ -43,14 +44,17 @@ impl Node for LoadImage {
         vec![PortSpec::output("image", ValueType::Image, "linear RGB radiance")]
     }
     fn params(&self) -> Vec<ParamSpec> {
-        vec![ParamSpec::path("path", "the image file: .exr, .hdr, .png or .jpg")]
+        vec![ParamSpec::path("path", "the image file: .exr, .hdr, .png or .jpg"), imageio::Budget::param()]
     }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
-        super::decode::<P>(params)?.path().map(|_| ())
+        let p = super::decode::<P>(params)?;
+        imageio::Budget::megapixels(p.max_megapixels)?;
+        p.path().map(|_| ())
     }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-        let path = ctx.params::<P>()?.path()?;
-        let (image, negative) = imageio::read_radiance(&path)?;
+        let p = ctx.params::<P>()?;
+        let (image, negative) = imageio::read_radiance(&p.path()?, imageio::Budget::megapixels(p.max_megapixels)?)?;
+        let path = p.path()?;
         for warning in imageio::eight_bit_warning(&path, "parameter `path`: the image").into_iter().chain(negative) {
             ctx.warn(warning);
         }

@@ -13,6 +13,7 @@ struct P {
     path: String,
     channel: String,
     threshold: f64,
+    max_megapixels: f64,
 }
 
 impl P {
@@ -27,6 +28,7 @@ impl P {
 
     fn check(&self) -> Result<std::path::PathBuf, NodeError> {
         self.channel()?;
+        crate::imageio::Budget::megapixels(self.max_megapixels)?;
         let path = super::required_path("path", &self.path, "the matte image (white object on black)")?;
         RgbFormat::from_path(&path).map_err(|e| NodeError::param("path", e))?;
         if !(self.threshold >= 0.0 && self.threshold < 1.0) {
@@ -68,6 +70,7 @@ impl Node for LoadMatte {
             ParamSpec::path("path", "the matte image: white (or opaque) on the object"),
             ParamSpec::choice("channel", &["auto", "gray", "alpha"], "auto", "which channel holds coverage"),
             ParamSpec::float("threshold", 0.5, "coverage above which a pixel is object, in [0, 1)"),
+            crate::imageio::Budget::param(),
         ]
     }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
@@ -78,7 +81,8 @@ impl Node for LoadMatte {
         let path = p.check()?;
         let image = ctx.optional_input::<ImageValue>("image")?;
         let reference = image.map(|i| ("the image on input `image`", (i.width, i.height)));
-        let matte = super::read_checked_matte(&path, p.channel()?, p.threshold as f32, reference)?;
+        let budget = crate::imageio::Budget::megapixels(p.max_megapixels)?;
+        let matte = super::read_checked_matte(&path, p.channel()?, p.threshold as f32, reference, budget)?;
         Ok(Outputs::from([("matte".to_string(), Value::from(matte))]))
     }
 }

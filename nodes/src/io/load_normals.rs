@@ -11,6 +11,7 @@ pub struct LoadNormals;
 #[derive(Deserialize)]
 struct P {
     path: String,
+    max_megapixels: f64,
 }
 
 impl P {
@@ -45,14 +46,17 @@ impl Node for LoadNormals {
         vec![PortSpec::output("normals", ValueType::NormalMap, "unit normals, zero off the object")]
     }
     fn params(&self) -> Vec<ParamSpec> {
-        vec![ParamSpec::path("path", "an RGB .exr file with R, G, B = x, y, z")]
+        vec![ParamSpec::path("path", "an RGB .exr file with R, G, B = x, y, z"), imageio::Budget::param()]
     }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
-        super::decode::<P>(params)?.check().map(|_| ())
+        let p = super::decode::<P>(params)?;
+        imageio::Budget::megapixels(p.max_megapixels)?;
+        p.check().map(|_| ())
     }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-        let path = ctx.params::<P>()?.check()?;
-        let normals = NormalMap(imageio::read_rgb(&path)?);
+        let p = ctx.params::<P>()?;
+        let path = p.check()?;
+        let normals = NormalMap(imageio::read_rgb_within(&path, imageio::Budget::megapixels(p.max_megapixels)?)?);
         Ok(Outputs::from([("normals".to_string(), Value::from(normals))]))
     }
 }

@@ -125,8 +125,9 @@ pub(crate) fn read_checked_matte(
     channel: MatteChannel,
     threshold: f32,
     image: Option<(&str, (usize, usize))>,
+    budget: imageio::Budget,
 ) -> Result<Mask, NodeError> {
-    let mask = imageio::read_mask(path, channel, threshold)?;
+    let mask = imageio::read_mask_within(path, channel, threshold, budget)?;
     if let Some((reference, size)) = image {
         check_size(path, "matte", (mask.width, mask.height), reference, size)?;
     }

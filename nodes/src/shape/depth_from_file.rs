@@ -25,6 +25,7 @@ pub struct DepthFromFile;
 struct P {
     path: String,
     mm_per_pixel: f64,
+    max_megapixels: f64,
 }
 
 impl P {
@@ -32,6 +33,7 @@ impl P {
         if self.path.is_empty() {
             return Err(NodeError::param("path", "no file given; set it to a single-channel .exr depth map in mm"));
         }
+        imageio::Budget::megapixels(self.max_megapixels)?;
         if !(self.mm_per_pixel.is_finite() && self.mm_per_pixel >= 0.0) {
             return Err(NodeError::param(
                 "mm_per_pixel",
@@ -119,6 +121,7 @@ impl Node for DepthFromFile {
                 0.0,
                 "side of one pixel in mm (surface in mm); 0 = surface in object widths, pixel side inferred from the depth",
             ),
+            imageio::Budget::param(),
         ]
     }
 
@@ -131,7 +134,7 @@ impl Node for DepthFromFile {
         let path = p.check()?;
         let matte = &ctx.input::<MaskValue>("matte")?.0;
         ctx.optional_input::<bssrdf_api::ImageValue>("image")?;
-        let file = imageio::read_single_channel_exr(&path)?;
+        let file = imageio::read_single_channel_exr_within(&path, imageio::Budget::megapixels(p.max_megapixels)?)?;
         let (depth, unit, pixel_size) = surface_depth(&file, matte, p.mm_per_pixel)?;
         let normals = super::normals_from_depth(&depth, matte, pixel_size);
         let surface = Surface::mirrored(unit, pixel_size, matte.clone(), depth, normals);
