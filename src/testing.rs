@@ -167,6 +167,13 @@ pub mod fixtures {
     }
 
     pub struct Save;
+    fn file_stem(params: &bssrdf_api::Params) -> String {
+        match params.get("name") {
+            Some(ron::Value::String(s)) => s.clone(),
+            _ => "result".into(),
+        }
+    }
+
     impl Node for Save {
         fn kind(&self) -> &'static str {
             "save_number"
@@ -186,11 +193,11 @@ pub mod fixtures {
         fn params(&self) -> Vec<ParamSpec> {
             vec![ParamSpec::string("name", "result", "file stem")]
         }
+        fn output_files(&self, params: &bssrdf_api::Params) -> Vec<String> {
+            vec![format!("{}.json", file_stem(params))]
+        }
         fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-            let name = match ctx.params.get("name") {
-                Some(ron::Value::String(s)) => s.clone(),
-                _ => "result".into(),
-            };
+            let name = file_stem(ctx.params);
             let v = scalar(ctx, "value")?;
             let bytes = serde_json::to_vec(&serde_json::json!({ "value": v })).unwrap();
             Ok(out("files", Files(vec![OutputFile { name: format!("{name}.json"), bytes }])))

@@ -148,6 +148,9 @@ fn two_outputs_with_one_file_name_are_an_error_before_anything_is_written() {
     ],
 )"#
         ));
+        // Refused when the graph is checked, before anything runs.
+        let planned = s.session().plan(&s.request(&[], &[])).map(|_| ()).unwrap_err().to_string();
+        assert!(planned.contains(says), "{name}: {planned}");
         let message = match s.session().run(&s.request(&[], &[]), &s.config("out")) {
             Err(e) => e.to_string(),
             Ok(_) => panic!("{name}: two outputs of one name were accepted"),

@@ -340,6 +340,25 @@ fn measure() -> Table {
             run(&plan, &RunOptions { store: Some(&store), progress: false }).unwrap_or_else(|e| panic!("{label}: {e}"));
         bssrdf::session::write_outputs(&plan, &out.report, &out.targets, &written.join(&label)).unwrap();
         for (i, node) in plan.nodes.iter().enumerate() {
+            // The file names a kind declares before running are the ones it writes, so `check`
+            // can refuse two nodes writing one file.
+            let declared = node.kind.output_files(&node.params);
+            if !declared.is_empty() {
+                let mut written: Vec<String> = out
+                    .targets
+                    .iter()
+                    .filter(|t| t.index == i)
+                    .filter_map(|t| match t.value.as_ref() {
+                        bssrdf_api::Value::Files(f) => Some(f.0.iter().map(|f| f.name.clone())),
+                        _ => None,
+                    })
+                    .flatten()
+                    .collect();
+                let mut declared = declared;
+                written.sort();
+                declared.sort();
+                assert_eq!(declared, written, "{label}/{}: output_files differs from the files written", node.id);
+            }
             let ports: Vec<String> = out
                 .targets
                 .iter()

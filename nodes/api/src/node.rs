@@ -207,6 +207,13 @@ pub trait Node: Send + Sync + 'static {
     fn reads_upstream_warnings(&self) -> bool {
         false
     }
+    /// The names of the files a run with these (checked) parameters writes, where they follow
+    /// from the parameters alone, as a save node's do; empty where they do not. `check`
+    /// refuses two nodes that would write one file before anything runs (the run checks the
+    /// files it actually got too, so a name left out here is still caught, later).
+    fn output_files(&self, _params: &Params) -> Vec<String> {
+        Vec::new()
+    }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError>;
 }
 

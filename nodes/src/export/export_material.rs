@@ -514,6 +514,9 @@ impl Node for ExportMaterial {
         ]
     }
 
+    fn output_files(&self, params: &Params) -> Vec<String> {
+        crate::io::declared_files(params, |p: P| p.check().map(|s| file_names(&s).to_vec()))
+    }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
         crate::io::decode::<P>(params)?.check().map(|_| ())
     }

@@ -50,6 +50,15 @@ pub(crate) fn decode<T: serde::de::DeserializeOwned>(params: &bssrdf_api::Params
     params.decode().map_err(|e| NodeError::new(format!("parameters: {e}")))
 }
 
+/// [`bssrdf_api::Node::output_files`] of a save kind: the names `names` gives for its
+/// decoded parameters, none when they do not decode or check.
+pub(crate) fn declared_files<T: serde::de::DeserializeOwned>(
+    params: &bssrdf_api::Params,
+    names: impl FnOnce(T) -> Result<Vec<String>, NodeError>,
+) -> Vec<String> {
+    decode::<T>(params).and_then(names).unwrap_or_default()
+}
+
 /// A path parameter that must be set.
 pub(crate) fn required_path(param: &str, value: &str, what: &str) -> Result<PathBuf, NodeError> {
     if value.is_empty() {

@@ -24,6 +24,9 @@ impl P {
     }
 }
 
+/// The files of a saved capture, inside its folder `name`.
+const CAPTURE_FILES: [&str; 5] = ["image.exr", "matte.png", "depth.exr", "normal.exr", "case.json"];
+
 /// The paper's standard index of refraction (Section 3.1), for captures saved without one.
 const DEFAULT_ETA: f64 = 1.3;
 
@@ -128,6 +131,11 @@ impl Node for SaveCapture {
     fn params(&self) -> Vec<ParamSpec> {
         vec![ParamSpec::string("name", "capture", "folder name, relative to the output folder")]
     }
+    fn output_files(&self, params: &Params) -> Vec<String> {
+        super::declared_files(params, |p: P| {
+            p.check().map(|name| CAPTURE_FILES.map(|f| format!("{name}/{f}")).to_vec())
+        })
+    }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
         super::decode::<P>(params)?.check().map(|_| ())
     }
@@ -181,12 +189,13 @@ impl Node for SaveCapture {
         }
         let case_bytes = super::json_bytes("case.json", &case)?;
         let file = |f: &str, bytes| OutputFile { name: format!("{name}/{f}"), bytes };
+        let [image_file, matte_file, depth_file, normal_file, case_file] = CAPTURE_FILES;
         let files = vec![
-            file("image.exr", imageio::encode_rgb_exr(image)?),
-            file("matte.png", imageio::encode_mask_png(&surface.mask)?),
-            file("depth.exr", imageio::encode_scalar_exr(&surface.front_depth, "Y")?),
-            file("normal.exr", imageio::encode_rgb_exr(&surface.front_normals.0)?),
-            file("case.json", case_bytes),
+            file(image_file, imageio::encode_rgb_exr(image)?),
+            file(matte_file, imageio::encode_mask_png(&surface.mask)?),
+            file(depth_file, imageio::encode_scalar_exr(&surface.front_depth, "Y")?),
+            file(normal_file, imageio::encode_rgb_exr(&surface.front_normals.0)?),
+            file(case_file, case_bytes),
         ];
         Ok(Outputs::from([("files".to_string(), Value::from(Files(files)))]))
     }

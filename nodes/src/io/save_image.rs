@@ -79,6 +79,9 @@ impl Node for SaveImage {
             ParamSpec::bool("auto_exposure", true, "scale the preview so the 99th luminance percentile is 0.9"),
         ]
     }
+    fn output_files(&self, params: &Params) -> Vec<String> {
+        super::declared_files(params, |p: P| p.check().map(|name| vec![format!("{name}.exr"), format!("{name}.png")]))
+    }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
         super::decode::<P>(params)?.check().map(|_| ())
     }

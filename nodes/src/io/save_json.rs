@@ -39,6 +39,9 @@ impl Node for SaveJson {
     fn params(&self) -> Vec<ParamSpec> {
         vec![ParamSpec::string("file", "out.json", "file name relative to the output folder")]
     }
+    fn output_files(&self, params: &Params) -> Vec<String> {
+        super::declared_files(params, |p: P| p.check().map(|file| vec![file]))
+    }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
         super::decode::<P>(params)?.check().map(|_| ())
     }

@@ -34,6 +34,9 @@ impl Node for SaveLights {
     fn params(&self) -> Vec<ParamSpec> {
         vec![ParamSpec::string("file", "light.json", "file name relative to the output folder")]
     }
+    fn output_files(&self, params: &Params) -> Vec<String> {
+        super::declared_files(params, |p: P| super::output_name("file", &p.file).map(|file| vec![file]))
+    }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
         super::output_name("file", &super::decode::<P>(params)?.file).map(|_| ())
     }

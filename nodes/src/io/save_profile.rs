@@ -165,6 +165,11 @@ impl Node for SaveProfile {
             ParamSpec::int("samples", 256, "number of uniform samples of Rd per channel (at least 2)"),
         ]
     }
+    fn output_files(&self, params: &Params) -> Vec<String> {
+        super::declared_files(params, |p: P| {
+            p.check().map(|(name, _)| vec![format!("{name}.json"), format!("{name}.png")])
+        })
+    }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
         super::decode::<P>(params)?.check().map(|_| ())
     }

@@ -1227,6 +1227,9 @@ impl Node for SaveReport {
             ParamSpec::float("eta", 1.3, "relative index of refraction of the renders' Fresnel terms"),
         ]
     }
+    fn output_files(&self, params: &Params) -> Vec<String> {
+        super::declared_files(params, |p: P| p.check().map(|spec| vec![spec.file]))
+    }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
         super::decode::<P>(params)?.check().map(|_| ())
     }

@@ -81,6 +81,12 @@ impl Node for SaveSurface {
     fn params(&self) -> Vec<ParamSpec> {
         vec![ParamSpec::string("name", "depth", "depth file name without extension, relative to the output folder")]
     }
+    fn output_files(&self, params: &Params) -> Vec<String> {
+        super::declared_files(params, |p: P| {
+            p.check()
+                .map(|name| vec![format!("{name}.exr"), format!("{name}.png"), super::sibling(&name, "normals.png")])
+        })
+    }
     fn check_params(&self, params: &Params) -> Result<(), NodeError> {
         super::decode::<P>(params)?.check().map(|_| ())
     }
