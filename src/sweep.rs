@@ -71,6 +71,61 @@ pub struct SweepRow {
     pub warnings: Vec<Warning>,
 }
 
+/// One combination of the axes' values: its folder name, its request and its values.
+struct Variant {
+    name: String,
+    request: Request,
+    values: Vec<String>,
+}
+
+/// Every combination of the axes' values, or an error, before anything runs, when two of
+/// them would make one folder name (values that differ only in characters a folder name
+/// cannot hold, `a/b` and `a_b`): the second would replace the first's outputs.
+fn variants(base: &Request, axes: &[Axis]) -> Result<Vec<Variant>, SessionError> {
+    let mut combos: Vec<Vec<usize>> = vec![vec![]];
+    for axis in axes {
+        combos = combos
+            .into_iter()
+            .flat_map(|c| (0..axis.values.len()).map(move |v| [c.clone(), vec![v]].concat()))
+            .collect();
+    }
+    let mut named: BTreeMap<String, String> = BTreeMap::new();
+    let mut out = Vec::new();
+    for combo in combos {
+        let mut request = base.clone();
+        let mut label = Vec::new();
+        let mut values = Vec::new();
+        let mut settings = Vec::new();
+        for (axis, &v) in axes.iter().zip(&combo) {
+            let value = &axis.values[v];
+            let setting = format!("{}={value}", axis.name);
+            if axis.swap {
+                request.swaps.push(setting.clone());
+            } else {
+                request.sets.push(setting.clone());
+            }
+            settings.push(setting);
+            label.push(format!("{}-{}", axis.name, value));
+            values.push(value.clone());
+        }
+        let name: String = label
+            .join("__")
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' })
+            .collect();
+        let described = settings.join(" ");
+        if let Some(first) = named.insert(name.clone(), described.clone()) {
+            return Err(SessionError::Usage(format!(
+                "the variants `{first}` and `{described}` would both be written to the folder `{name}` (a folder \
+                 name keeps only letters, digits, `-`, `_` and `.`), so one would replace the other; change one of \
+                 the values"
+            )));
+        }
+        out.push(Variant { name, request, values });
+    }
+    Ok(out)
+}
+
 /// Run every variant into `out_dir/<variant>/` and write `out_dir/sweep.csv`.
 pub fn sweep(
     session: &Session,
@@ -84,40 +139,8 @@ pub fn sweep(
         return Err(SessionError::Usage("sweep needs at least one --vary or --swap-each".into()));
     }
     let store = session.open_store(base, config)?;
-    let mut combos: Vec<Vec<usize>> = vec![vec![]];
-    for axis in axes {
-        combos = combos
-            .into_iter()
-            .flat_map(|c| (0..axis.values.len()).map(move |v| [c.clone(), vec![v]].concat()))
-            .collect();
-    }
     let mut rows = Vec::new();
-    let mut used_names = BTreeSet::new();
-    for combo in combos {
-        let mut request = base.clone();
-        let mut label = Vec::new();
-        let mut values = Vec::new();
-        for (axis, &v) in axes.iter().zip(&combo) {
-            let value = &axis.values[v];
-            if axis.swap {
-                request.swaps.push(format!("{}={value}", axis.name));
-            } else {
-                request.sets.push(format!("{}={value}", axis.name));
-            }
-            label.push(format!("{}-{}", axis.name, value));
-            values.push(value.clone());
-        }
-        let base: String = label
-            .join("__")
-            .chars()
-            .map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' })
-            .collect();
-        // Values that differ only in characters a folder name cannot hold (`a/b`, `a_b`) still
-        // get folders and rows of their own.
-        let variant = (1..)
-            .map(|k| if k == 1 { base.clone() } else { format!("{base}-{k}") })
-            .find(|name| used_names.insert(name.clone()))
-            .expect("some suffix is free");
+    for Variant { name: variant, request, values } in variants(base, axes)? {
         let dir = out_dir.join(&variant);
         let mut fields = BTreeMap::new();
         let mut ran = 0;

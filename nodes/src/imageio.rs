@@ -153,6 +153,25 @@ impl Budget {
     }
 }
 
+/// An error if `path` exists but is not a regular file (a FIFO, a socket, a device, a
+/// folder): opening a FIFO waits for a writer, maybe for ever. A missing path is left to the
+/// reader, whose message says so.
+pub fn check_regular_file(path: &Path) -> Result<(), NodeError> {
+    match std::fs::metadata(path) {
+        Ok(meta) if !meta.is_file() => Err(NodeError::file(
+            path,
+            if meta.is_dir() {
+                "is a folder, not a file".to_string()
+            } else {
+                "is not a regular file (a FIFO, a socket or a device), which this node does not read: reading it \
+                 could wait for ever; give the path of a file"
+                    .to_string()
+            },
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// Decode an image file with `image`, reporting failures against the file. The size in the
 /// header is checked first, and the decoder may allocate no more than that size implies.
 fn decode(path: &Path, format: ImageFormat, budget: Budget) -> Result<DynamicImage, NodeError> {
@@ -233,6 +252,7 @@ pub fn read_rgb(path: &Path) -> Result<Image, NodeError> {
 
 /// [`read_rgb`] of a file within `budget`.
 pub fn read_rgb_within(path: &Path, budget: Budget) -> Result<Image, NodeError> {
+    check_regular_file(path)?;
     let format = RgbFormat::from_path(path)?;
     if format == RgbFormat::Exr {
         let names = exr_channel_names_within(path, budget)?;
@@ -356,6 +376,7 @@ pub fn read_mask(path: &Path, channel: MatteChannel, threshold: f32) -> Result<M
 
 /// [`read_mask`] of a file within `budget`.
 pub fn read_mask_within(path: &Path, channel: MatteChannel, threshold: f32, budget: Budget) -> Result<Mask, NodeError> {
+    check_regular_file(path)?;
     let format = RgbFormat::from_path(path)?;
     let decoded = decode(path, format.image_format(), budget)?;
     let rgba = decoded.to_rgba32f();
@@ -397,6 +418,7 @@ pub fn read_single_channel_exr(path: &Path) -> Result<ScalarMap, NodeError> {
 
 /// [`read_single_channel_exr`] of a file within `budget`.
 pub fn read_single_channel_exr_within(path: &Path, budget: Budget) -> Result<ScalarMap, NodeError> {
+    check_regular_file(path)?;
     exr_channel_names_within(path, budget)?;
     let img = exr::prelude::read_first_flat_layer_from_file(path)
         .map_err(|e| NodeError::file(path, format!("not a readable OpenEXR file: {e}")))?;

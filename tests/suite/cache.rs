@@ -338,16 +338,14 @@ fn hashing_a_folder_with_a_fifo_and_a_link_loop_ends_and_still_sees_its_files() 
 }
 
 #[test]
-fn sweep_values_that_make_the_same_folder_name_keep_folders_and_rows_of_their_own() {
+fn sweep_values_that_make_the_same_folder_name_are_refused_before_anything_runs() {
     let s = Scratch::with_graph(DIAMOND);
     let axes = [bssrdf::sweep::Axis::vary(r#"save_sum.name="x y","x_y""#).unwrap()];
-    let rows =
+    let err =
         bssrdf::sweep::sweep(&s.session(), &s.request(&[], &[]), &axes, &s.config("unused"), &s.path("sweep"), None)
-            .unwrap();
-    let names: BTreeSet<String> = rows.iter().map(|r| r.variant.clone()).collect();
-    assert_eq!(names.len(), 2, "{names:?}");
-    for name in &names {
-        assert!(s.path(&format!("sweep/{name}/run.json")).is_file(), "{name} has no folder");
-    }
-    assert!(names.iter().any(|n| n.ends_with("-2")), "the second of one name is suffixed: {names:?}");
+            .map(|_| ())
+            .unwrap_err()
+            .to_string();
+    assert!(err.contains("`save_sum.name=\"x y\"` and `save_sum.name=\"x_y\"` would both be written to the folder `save_sum.name-_x_y_`"), "{err}");
+    assert!(!s.path("sweep").exists(), "a variant ran before the collision was refused");
 }

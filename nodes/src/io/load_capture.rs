@@ -165,6 +165,7 @@ pub(crate) fn read_capture_warned(dir: &Path, budget: imageio::Budget) -> Result
             dir.display()
         )));
     }
+    imageio::check_regular_file(&case_path)?;
     let text =
         std::fs::read_to_string(&case_path).map_err(|e| NodeError::file(&case_path, format!("cannot read: {e}")))?;
     let case = parse_case(&case_path, &text)?;

@@ -155,4 +155,20 @@ mod tests {
             assert!(err.contains(name) && err.contains(says), "{name}: {err}");
         }
     }
+
+    #[test]
+    fn a_fifo_or_a_folder_given_as_the_image_is_an_error_not_a_wait() {
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("image.exr");
+        if !std::process::Command::new("mkfifo").arg(&fifo).status().is_ok_and(|s| s.success()) {
+            println!("skipping: mkfifo is not available");
+            return;
+        }
+        let err = run(&LoadImage, &[("path", s(fifo.to_str().unwrap()))], vec![]).unwrap_err().message;
+        assert!(err.contains("image.exr") && err.contains("not a regular file"), "{err}");
+        let folder = dir.path().join("folder.exr");
+        std::fs::create_dir(&folder).unwrap();
+        let err = run(&LoadImage, &[("path", s(folder.to_str().unwrap()))], vec![]).unwrap_err().message;
+        assert!(err.contains("is a folder"), "{err}");
+    }
 }

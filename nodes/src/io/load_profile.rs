@@ -200,6 +200,7 @@ impl Node for LoadProfile {
     }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
         let path = ctx.params::<P>()?.check()?;
+        crate::imageio::check_regular_file(&path)?;
         let text = std::fs::read_to_string(&path).map_err(|e| NodeError::file(&path, format!("cannot read: {e}")))?;
         let profile = parse_profile(&path, &text)?;
         Ok(Outputs::from([("profile".to_string(), Value::from(profile))]))
