@@ -40,6 +40,9 @@ pub mod shape;
 pub mod solve;
 pub mod vector_state;
 
+#[cfg(test)]
+mod testing;
+
 /// Register every node kind of this crate.
 pub fn register_all(registry: &mut Registry) {
     io::register(registry);

@@ -1064,55 +1064,9 @@ pub fn mask_width_px(mask: &Grid<bool>) -> usize {
 pub(crate) mod testing {
     //! Helpers for the tests of the assemble and render groups.
 
-    use std::collections::BTreeMap;
-    use std::path::PathBuf;
-    use std::sync::Arc;
+    pub use crate::testing::{groundtruth, int, num, params, run, string, vec3};
 
-    use bssrdf_api::node::Outputs;
-    use bssrdf_api::{
-        DistanceUnit, Grid, Light, LightSet, Node, NodeError, NormalMap, Params, RunContext, Surface, Value,
-    };
-
-    /// The node's declared defaults with `overrides` on top.
-    pub fn params(node: &dyn Node, overrides: &[(&str, ron::Value)]) -> Params {
-        let mut values: BTreeMap<String, ron::Value> =
-            node.params().into_iter().map(|p| (p.name.to_string(), p.default)).collect();
-        for (k, v) in overrides {
-            assert!(values.contains_key(*k), "`{k}` is not a parameter of {}", node.kind());
-            let spec = node.params().into_iter().find(|p| p.name == *k).unwrap();
-            values.insert(k.to_string(), spec.ty.check(v).unwrap_or_else(|e| panic!("{k}: {e}")));
-        }
-        Params { values }
-    }
-
-    pub fn num(x: f64) -> ron::Value {
-        ron::Value::Number(x.into())
-    }
-
-    pub fn int(x: i64) -> ron::Value {
-        ron::Value::Number(x.into())
-    }
-
-    pub fn vec3(v: [f64; 3]) -> ron::Value {
-        ron::Value::Seq(v.iter().map(|x| num(*x)).collect())
-    }
-
-    pub fn string(s: &str) -> ron::Value {
-        ron::Value::String(s.into())
-    }
-
-    /// Check the parameters, then run, as the engine does.
-    pub fn run(
-        node: &dyn Node,
-        overrides: &[(&str, ron::Value)],
-        inputs: Vec<(&str, Value)>,
-    ) -> Result<Outputs, NodeError> {
-        let params = params(node, overrides);
-        node.check_params(&params)?;
-        let inputs: BTreeMap<String, Arc<Value>> =
-            inputs.into_iter().map(|(k, v)| (k.to_string(), Arc::new(v))).collect();
-        node.run(&RunContext::new("test", &params, &inputs))
-    }
+    use bssrdf_api::{DistanceUnit, Grid, Light, LightSet, NormalMap, Surface};
 
     /// A sphere of radius `radius` (mm) at the origin, `n` x `n` pixels of `ps` mm.
     pub fn sphere(n: usize, ps: f64, radius: f64) -> Surface {
@@ -1157,17 +1111,6 @@ pub(crate) mod testing {
     pub fn key_light() -> LightSet {
         let d = [-0.45047324549222567, 0.45047324549222567, 0.7708097756200306];
         LightSet { lights: vec![Light { direction: d, intensity: [1.0, 0.8, 0.6] }] }
-    }
-
-    /// The shared ground-truth folder, if this checkout has one beside it.
-    pub fn groundtruth(case: &str) -> Option<PathBuf> {
-        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/groundtruth").join(case);
-        if dir.join("case.json").exists() {
-            Some(dir)
-        } else {
-            println!("skipped: {} is missing", dir.display());
-            None
-        }
     }
 }
 

@@ -35,54 +35,7 @@ pub(crate) fn channel_name(c: usize) -> String {
 
 #[cfg(test)]
 pub(crate) mod test_util {
-    use std::collections::BTreeMap;
-    use std::sync::Arc;
-
-    use bssrdf_api::node::Outputs;
-    use bssrdf_api::{Node, NodeError, Params, RunContext, Value};
-
-    /// The node's declared defaults with `overrides` on top.
-    pub fn params(node: &dyn Node, overrides: &[(&str, ron::Value)]) -> Params {
-        let mut values: BTreeMap<String, ron::Value> =
-            node.params().into_iter().map(|p| (p.name.to_string(), p.default)).collect();
-        for (k, v) in overrides {
-            assert!(values.contains_key(*k), "`{k}` is not a parameter of {}", node.kind());
-            values.insert(k.to_string(), v.clone());
-        }
-        Params { values }
-    }
-
-    pub fn int(x: i64) -> ron::Value {
-        ron::Value::Number(x.into())
-    }
-
-    pub fn float(x: f64) -> ron::Value {
-        ron::Value::Number(x.into())
-    }
-
-    /// Run `node` the way the engine does: check the parameters, then run.
-    pub fn run(
-        node: &dyn Node,
-        overrides: &[(&str, ron::Value)],
-        inputs: Vec<(&str, Value)>,
-    ) -> Result<Outputs, NodeError> {
-        run_warned(node, overrides, inputs).map(|(out, _)| out)
-    }
-
-    /// [`run`], and the warnings the node reported.
-    pub fn run_warned(
-        node: &dyn Node,
-        overrides: &[(&str, ron::Value)],
-        inputs: Vec<(&str, Value)>,
-    ) -> Result<(Outputs, Vec<String>), NodeError> {
-        let params = params(node, overrides);
-        node.check_params(&params)?;
-        let inputs: BTreeMap<String, Arc<Value>> =
-            inputs.into_iter().map(|(k, v)| (k.to_string(), Arc::new(v))).collect();
-        let ctx = RunContext::new("test", &params, &inputs);
-        let out = node.run(&ctx)?;
-        Ok((out, ctx.into_warnings()))
-    }
+    pub use crate::testing::{int, num as float, params, run, run_warned};
 
     #[test]
     fn every_fit_kind_declares_its_defaults_consistently() {

@@ -165,59 +165,9 @@ pub(crate) fn read_checked_matte(
 
 #[cfg(test)]
 pub(crate) mod testutil {
-    use std::path::{Path, PathBuf};
+    pub use crate::testing::{groundtruth, params, run, run_warned, string as s};
 
-    use bssrdf_api::node::Outputs;
-    use bssrdf_api::{Grid, NodeError, Params, RunContext, Value};
-
-    /// A ground-truth capture folder, or `None` (with a message) when the shared data is absent.
-    pub fn groundtruth(case: &str) -> Option<PathBuf> {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/groundtruth").join(case);
-        if dir.is_dir() {
-            Some(dir)
-        } else {
-            println!("skipping: {} is missing", dir.display());
-            None
-        }
-    }
-
-    /// Declared defaults overridden by `set`, as the engine would merge them.
-    pub fn params(node: &dyn bssrdf_api::Node, set: &[(&str, ron::Value)]) -> Params {
-        let mut p = Params::default();
-        for spec in node.params() {
-            p.values.insert(spec.name.to_string(), spec.default.clone());
-        }
-        for (k, v) in set {
-            p.values.insert(k.to_string(), v.clone());
-        }
-        p
-    }
-
-    pub fn s(v: &str) -> ron::Value {
-        ron::Value::String(v.to_string())
-    }
-
-    pub fn run(
-        node: &dyn bssrdf_api::Node,
-        set: &[(&str, ron::Value)],
-        inputs: Vec<(&str, Value)>,
-    ) -> Result<Outputs, NodeError> {
-        run_warned(node, set, inputs).map(|(out, _)| out)
-    }
-
-    /// [`run`], and the warnings the node reported.
-    pub fn run_warned(
-        node: &dyn bssrdf_api::Node,
-        set: &[(&str, ron::Value)],
-        inputs: Vec<(&str, Value)>,
-    ) -> Result<(Outputs, Vec<String>), NodeError> {
-        let params = params(node, set);
-        node.check_params(&params)?;
-        let inputs = inputs.into_iter().map(|(k, v)| (k.to_string(), std::sync::Arc::new(v))).collect();
-        let ctx = RunContext::new("test", &params, &inputs);
-        let out = node.run(&ctx)?;
-        Ok((out, ctx.into_warnings()))
-    }
+    use bssrdf_api::Grid;
 
     /// A disc matte of a w x h grid.
     pub fn disc(w: usize, h: usize) -> Grid<bool> {

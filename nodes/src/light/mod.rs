@@ -26,45 +26,11 @@ pub(crate) fn decode<T: serde::de::DeserializeOwned>(params: &Params) -> Result<
 pub(crate) mod testing {
     //! Helpers for the tests of the light group.
 
-    use std::collections::BTreeMap;
-    use std::path::{Path, PathBuf};
-    use std::sync::Arc;
+    pub use crate::testing::{groundtruth, int, num, params, run};
 
-    use bssrdf_api::node::Outputs;
-    use bssrdf_api::{Grid, Image, ImageValue, Mask, MaskValue, Node, NodeError, Params, RunContext, Value};
+    use std::path::Path;
 
-    /// The node's declared defaults with `overrides` on top, checked as the engine does.
-    pub fn params(node: &dyn Node, overrides: &[(&str, ron::Value)]) -> Params {
-        let specs = node.params();
-        let mut values: BTreeMap<String, ron::Value> =
-            specs.iter().map(|p| (p.name.to_string(), p.default.clone())).collect();
-        for (k, v) in overrides {
-            let spec = specs.iter().find(|p| p.name == *k).unwrap_or_else(|| panic!("no parameter `{k}`"));
-            values.insert(k.to_string(), spec.ty.check(v).unwrap_or_else(|e| panic!("{k}: {e}")));
-        }
-        Params { values }
-    }
-
-    pub fn int(x: i64) -> ron::Value {
-        ron::Value::Number(x.into())
-    }
-
-    pub fn num(x: f64) -> ron::Value {
-        ron::Value::Number(x.into())
-    }
-
-    /// Check the parameters, then run.
-    pub fn run(
-        node: &dyn Node,
-        overrides: &[(&str, ron::Value)],
-        inputs: Vec<(&str, Value)>,
-    ) -> Result<Outputs, NodeError> {
-        let params = params(node, overrides);
-        node.check_params(&params)?;
-        let inputs: BTreeMap<String, Arc<Value>> =
-            inputs.into_iter().map(|(k, v)| (k.to_string(), Arc::new(v))).collect();
-        node.run(&RunContext::new("test", &params, &inputs))
-    }
+    use bssrdf_api::{Grid, Image, ImageValue, Mask, MaskValue, Value};
 
     pub fn image_of(v: &Value) -> &Image {
         match v {
@@ -77,17 +43,6 @@ pub(crate) mod testing {
         match v {
             Value::Mask(MaskValue(m)) => m,
             other => panic!("expected a mask, got {}", other.value_type()),
-        }
-    }
-
-    /// A ground-truth capture's folder, or `None` (with a message) where `../shared` is absent.
-    pub fn groundtruth(case: &str) -> Option<PathBuf> {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/groundtruth").join(case);
-        if dir.is_dir() {
-            Some(dir)
-        } else {
-            println!("skipping: {} is missing", dir.display());
-            None
         }
     }
 

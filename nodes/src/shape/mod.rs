@@ -251,58 +251,13 @@ pub(crate) fn normals_from_depth(depth: &ScalarMap, matte: &Mask, pixel_size: f6
 pub(crate) mod testing {
     //! Helpers of the shape tests: ground-truth captures and statistics over a matte.
 
-    use std::collections::BTreeMap;
-    use std::path::PathBuf;
-    use std::sync::Arc;
+    pub use crate::testing::{groundtruth, num, params, run, string};
 
-    use bssrdf_api::node::Outputs;
-    use bssrdf_api::{Grid, Image, Mask, Node, NodeError, Params, RunContext, ScalarMap, Surface, Value};
+    use std::path::PathBuf;
+
+    use bssrdf_api::{Grid, Image, Mask, ScalarMap, Surface, Value};
 
     use crate::imageio::{self, MatteChannel};
-
-    pub fn num(x: f64) -> ron::Value {
-        ron::Value::Number(x.into())
-    }
-
-    pub fn string(s: &str) -> ron::Value {
-        ron::Value::String(s.into())
-    }
-
-    /// The node's declared defaults with `overrides` on top, type-checked as the engine does.
-    pub fn params(node: &dyn Node, overrides: &[(&str, ron::Value)]) -> Params {
-        let specs = node.params();
-        let mut values: BTreeMap<String, ron::Value> =
-            specs.iter().map(|p| (p.name.to_string(), p.default.clone())).collect();
-        for (k, v) in overrides {
-            let spec = specs.iter().find(|p| p.name == *k).unwrap_or_else(|| panic!("no parameter `{k}`"));
-            values.insert(k.to_string(), spec.ty.check(v).unwrap_or_else(|e| panic!("{k}: {e}")));
-        }
-        Params { values }
-    }
-
-    /// Check the parameters, then run, as the engine does.
-    pub fn run(
-        node: &dyn Node,
-        overrides: &[(&str, ron::Value)],
-        inputs: Vec<(&str, Value)>,
-    ) -> Result<Outputs, NodeError> {
-        let params = params(node, overrides);
-        node.check_params(&params)?;
-        let inputs: BTreeMap<String, Arc<Value>> =
-            inputs.into_iter().map(|(k, v)| (k.to_string(), Arc::new(v))).collect();
-        node.run(&RunContext::new("test", &params, &inputs))
-    }
-
-    /// The shared ground-truth folder of `case`, or `None` with a message when it is absent.
-    pub fn groundtruth(case: &str) -> Option<PathBuf> {
-        let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/groundtruth").join(case);
-        if dir.join("case.json").exists() {
-            Some(dir)
-        } else {
-            println!("skipped: {} is missing", dir.display());
-            None
-        }
-    }
 
     /// A ground-truth sphere capture: image, matte and true depth (mm), or `None` with a
     /// message when the shared folder is absent.

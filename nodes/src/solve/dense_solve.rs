@@ -501,7 +501,10 @@ mod tests {
 
     #[test]
     fn method_is_checked() {
-        let params = crate::solve::testing::params_for(&DenseSolve, &[("method", string("svd"))]);
+        // Validation refuses an unknown choice first; the node refuses it too, for callers
+        // that bypass validation.
+        let mut params = crate::solve::testing::params_for(&DenseSolve, &[]);
+        params.values.insert("method".into(), string("svd"));
         assert!(DenseSolve.check_params(&params).unwrap_err().message.contains("`method`"));
     }
 

@@ -1,42 +1,10 @@
 //! Test helpers for the `solve` and `prepare` nodes: running a node the way the engine
 //! does (declared defaults merged with overrides) and building small linear systems.
 
-use std::collections::BTreeMap;
-use std::sync::Arc;
-
 use bssrdf_api::node::Outputs;
-use bssrdf_api::{
-    Basis, BasisKind, ChannelSystem, DistanceUnit, LinearSystem, Matrix, Node, NodeError, Params, Record, RunContext,
-    Value,
-};
+use bssrdf_api::{Basis, BasisKind, ChannelSystem, DistanceUnit, LinearSystem, Matrix, Record, Value};
 
-/// The node's declared defaults with `overrides` on top.
-pub(crate) fn params_for(node: &dyn Node, overrides: &[(&str, ron::Value)]) -> Params {
-    let mut values: BTreeMap<String, ron::Value> =
-        node.params().into_iter().map(|p| (p.name.to_string(), p.default)).collect();
-    for (name, value) in overrides {
-        assert!(values.contains_key(*name), "`{name}` is not a parameter of {}", node.kind());
-        values.insert(name.to_string(), value.clone());
-    }
-    Params { values }
-}
-
-/// Check the parameters and run the node on `inputs`.
-pub(crate) fn run(
-    node: &dyn Node,
-    overrides: &[(&str, ron::Value)],
-    inputs: Vec<(&str, Value)>,
-) -> Result<Outputs, NodeError> {
-    let params = params_for(node, overrides);
-    node.check_params(&params)?;
-    let inputs: BTreeMap<String, Arc<Value>> = inputs.into_iter().map(|(k, v)| (k.to_string(), Arc::new(v))).collect();
-    let ctx = RunContext::new("test", &params, &inputs);
-    let out = node.run(&ctx)?;
-    for port in node.outputs() {
-        assert!(out.contains_key(port.name), "{} did not produce output `{}`", node.kind(), port.name);
-    }
-    Ok(out)
-}
+pub(crate) use crate::testing::{params as params_for, run};
 
 pub(crate) fn float(x: f64) -> ron::Value {
     ron::Value::Number(x.into())
