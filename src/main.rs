@@ -103,9 +103,12 @@ enum Command {
     Cache {
         #[command(subcommand)]
         action: CacheAction,
-        /// Cache folder.
-        #[arg(long, value_name = "DIR", default_value = ".bssrdf-cache", global = true)]
-        cache_dir: PathBuf,
+        /// Cache folder (default: the one `run` uses for --graph, else ./.bssrdf-cache).
+        #[arg(long, value_name = "DIR", global = true)]
+        cache_dir: Option<PathBuf>,
+        /// The graph whose cache to use: the `.bssrdf-cache/` beside it, as `run` does.
+        #[arg(long, value_name = "GRAPH", global = true)]
+        graph: Option<PathBuf>,
     },
 }
 
@@ -236,7 +239,20 @@ fn run(command: Command) -> Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Cache { action, cache_dir } => {
+        Command::Cache { action, cache_dir, graph } => {
+            let cache_dir = match (cache_dir, graph) {
+                (Some(dir), _) => dir,
+                (None, Some(graph)) => session.cache_dir(&session.request(&graph, &[], &[]), &RunConfig::default()),
+                (None, None) => PathBuf::from(".bssrdf-cache"),
+            };
+            // Inspecting a cache never makes one: a missing folder is most often the wrong one.
+            if !cache_dir.is_dir() {
+                return Err(anyhow!(
+                    "there is no cache folder {}: `run` keeps its cache beside the graph file (for the README's \
+                     example, graphs/.bssrdf-cache); name it with --graph GRAPH or --cache-dir DIR",
+                    cache_dir.display()
+                ));
+            }
             let store = Store::open(&cache_dir)
                 .with_context(|| format!("cannot open the cache folder {}", cache_dir.display()))?;
             match action {

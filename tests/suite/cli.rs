@@ -297,3 +297,27 @@ fn a_file_the_capture_does_not_read_reruns_nothing_and_one_it_reads_reruns_its_r
     std::fs::write(capture.join("case.json"), case).unwrap();
     assert!(run(&[]) > 0, "an edited case.json reran nothing");
 }
+
+#[test]
+fn cache_commands_find_the_cache_run_used_and_never_make_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let graph = tmp.path().join("g.ron");
+    std::fs::write(
+        &graph,
+        r#"(nodes: [
+            (id: "material", kind: "dipole_profile", params: (material: "marble")),
+            (id: "save", kind: "save_json", params: (file: "marble.json"), inputs: (record: "material.record")),
+        ])"#,
+    )
+    .unwrap();
+    let (g, out) = (graph.to_str().unwrap(), tmp.path().join("o"));
+    assert!(bssrdf(&["run", g, "--out", out.to_str().unwrap()], tmp.path()).status.success());
+    // From another folder, the graph names the cache `run` used (beside it).
+    let stats = bssrdf(&["cache", "stats", "--graph", g], &repo());
+    let text = String::from_utf8_lossy(&stats.stdout).into_owned();
+    assert!(stats.status.success() && text.contains(" 2 entries"), "{text}{}", stderr(&stats));
+    let missing = tmp.path().join("no-cache-here");
+    let refused = bssrdf(&["cache", "stats", "--cache-dir", missing.to_str().unwrap()], tmp.path());
+    assert!(!refused.status.success() && stderr(&refused).contains("there is no cache folder"), "{}", stderr(&refused));
+    assert!(!missing.exists(), "cache stats made a cache folder");
+}

@@ -8,7 +8,8 @@
 
 /// The version of column dropping, the normal equations, Cholesky and condition numbers: composed into the version of every kind that runs this code;
 /// bump it when a change here changes any result.
-pub const VERSION: u32 = 1;
+// 2: the passive-set solves of nnls_gram use the shared Cholesky (rounding-level changes).
+pub const VERSION: u32 = 2;
 
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{ChannelProfile, LinearSystem, Matrix, NodeError, PortSpec, Profile, Record, Value, ValueType};
@@ -225,15 +226,23 @@ impl NormalEquations {
 /// diagonal entry of L) is NaN or not above `min_pivot`: 0 asks only for positive
 /// definiteness, a larger floor refuses columns too close to the span of those before.
 pub(crate) fn cholesky(g: &[f64], n: usize, min_pivot: f64) -> Option<Vec<f64>> {
+    factor(g, n, |s| (!s.is_nan() && s > min_pivot).then(|| s.sqrt()))
+}
+
+/// [`cholesky`] of a positive semi-definite G that never fails: a pivot at or below
+/// `floor` is raised to it, so a direction G does not constrain gets a tiny, finite weight.
+pub(crate) fn cholesky_semidefinite(g: &[f64], n: usize, floor: f64) -> Vec<f64> {
+    factor(g, n, |s| Some(s.max(floor).sqrt())).expect("a raised pivot never fails")
+}
+
+/// The Cholesky recurrence, with `diagonal` turning each pivot into L's diagonal entry.
+fn factor(g: &[f64], n: usize, diagonal: impl Fn(f64) -> Option<f64>) -> Option<Vec<f64>> {
     let mut l = vec![0.0; n * n];
     for i in 0..n {
         for j in 0..=i {
             let s: f64 = g[i * n + j] - (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum::<f64>();
             if i == j {
-                if s.is_nan() || s <= min_pivot {
-                    return None;
-                }
-                l[i * n + i] = s.sqrt();
+                l[i * n + i] = diagonal(s)?;
             } else {
                 l[i * n + j] = s / l[j * n + j];
             }
@@ -250,8 +259,14 @@ pub(crate) fn forward_substitute(l: &[f64], n: usize, b: &mut [f64]) {
     }
 }
 
-/// `lambda_max / lambda_min` of a symmetric k x k matrix; infinite when it is not positive
-/// definite in floating point (or the eigenvalues cannot be computed).
+/// Solve L^T x = b in place for a lower-triangular L (row-major n x n).
+pub(crate) fn back_substitute_transposed(l: &[f64], n: usize, b: &mut [f64]) {
+    for p in (0..n).rev() {
+        let s: f64 = (p + 1..n).map(|q| l[q * n + p] * b[q]).sum();
+        b[p] = (b[p] - s) / l[p * n + p];
+    }
+}
+
 /// Lawson–Hanson active-set solution of min x^T G x - 2 g^T x over x >= 0, G positive
 /// semi-definite (m x m) and small: the one non-negative least squares on normal equations
 /// (light intensities, smoothed profiles; `dense_solve` works on the R factor instead).
@@ -299,25 +314,11 @@ pub(crate) fn nnls_gram(g: &[f64], rhs: &[f64], m: usize) -> Vec<f64> {
 fn solve_passive(g: &[f64], rhs: &[f64], passive: &[bool], m: usize) -> Vec<f64> {
     let idx: Vec<usize> = (0..m).filter(|&i| passive[i]).collect();
     let n = idx.len();
-    let mut l = vec![0.0; n * n];
-    for a in 0..n {
-        for b in 0..=a {
-            let mut v = g[idx[a] * m + idx[b]];
-            for c in 0..b {
-                v -= l[a * n + c] * l[b * n + c];
-            }
-            l[a * n + b] = if a == b { v.max(1e-300).sqrt() } else { v / l[b * n + b] };
-        }
-    }
-    let mut z = vec![0.0; n];
-    for a in 0..n {
-        let v = rhs[idx[a]] - (0..a).map(|c| l[a * n + c] * z[c]).sum::<f64>();
-        z[a] = v / l[a * n + a];
-    }
-    for a in (0..n).rev() {
-        let v = z[a] - (a + 1..n).map(|c| l[c * n + a] * z[c]).sum::<f64>();
-        z[a] = v / l[a * n + a];
-    }
+    let g_pp: Vec<f64> = (0..n * n).map(|e| g[idx[e / n] * m + idx[e % n]]).collect();
+    let l = cholesky_semidefinite(&g_pp, n, 1e-300);
+    let mut z: Vec<f64> = idx.iter().map(|&i| rhs[i]).collect();
+    forward_substitute(&l, n, &mut z);
+    back_substitute_transposed(&l, n, &mut z);
     let mut out = vec![0.0; m];
     for (a, &i) in idx.iter().enumerate() {
         out[i] = z[a];
@@ -325,6 +326,8 @@ fn solve_passive(g: &[f64], rhs: &[f64], passive: &[bool], m: usize) -> Vec<f64>
     out
 }
 
+/// `lambda_max / lambda_min` of a symmetric k x k matrix; infinite when it is not positive
+/// definite in floating point (or the eigenvalues cannot be computed).
 pub(crate) fn condition_number(k: usize, g: &[f64]) -> f64 {
     let m = Mat::<f64>::from_fn(k, k, |i, j| g[i * k + j]);
     match vector_state::faer(|| m.self_adjoint_eigenvalues(Side::Lower)) {

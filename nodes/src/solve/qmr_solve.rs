@@ -5,7 +5,7 @@
 //! Systems", Fig. 2.17.
 
 use bssrdf_api::node::Outputs;
-use bssrdf_api::{LinearSystem, Node, NodeError, ParamSpec, Params, PortSpec, RunContext};
+use bssrdf_api::{LinearSystem, Node, NodeError, ParamSpec, Params, PortSpec, Record, RunContext, Value};
 use serde::Deserialize;
 use serde_json::json;
 
@@ -16,6 +16,7 @@ pub struct QmrSolve;
 #[derive(Deserialize)]
 struct P {
     tolerance: f64,
+    accept_residual: f64,
     max_iterations: i64,
     drop_tolerance: f64,
 }
@@ -24,6 +25,12 @@ impl P {
     fn validate(&self) -> Result<(), NodeError> {
         if !(self.tolerance > 0.0 && self.tolerance < 1.0) {
             return Err(NodeError::param("tolerance", format!("must be in (0, 1), got {}", self.tolerance)));
+        }
+        if !(self.accept_residual >= self.tolerance && self.accept_residual < 1.0) {
+            return Err(NodeError::param(
+                "accept_residual",
+                format!("must be in [tolerance, 1), got {} (tolerance {})", self.accept_residual, self.tolerance),
+            ));
         }
         if self.max_iterations < 0 {
             return Err(NodeError::param(
@@ -48,15 +55,9 @@ pub(crate) fn check_drop_tolerance(drop_tolerance: f64) -> Result<(), NodeError>
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) enum QmrFailure {
     /// A scalar of the recurrences became zero or non-finite.
-    Breakdown {
-        quantity: &'static str,
-        value: f64,
-        iteration: usize,
-    },
-    NotConverged {
-        iterations: usize,
-        residual: f64,
-    },
+    Breakdown { quantity: &'static str, value: f64, iteration: usize },
+    /// The iteration limit was reached; `x` is the last iterate.
+    NotConverged { iterations: usize, residual: f64, x: Vec<f64> },
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -194,7 +195,7 @@ pub(crate) fn qmr(
             return Ok(QmrOutcome { x, iterations: i, residual });
         }
     }
-    Err(QmrFailure::NotConverged { iterations: max_iterations, residual })
+    Err(QmrFailure::NotConverged { iterations: max_iterations, residual, x })
 }
 
 const ADVICE: &str =
@@ -216,10 +217,15 @@ fn solve_channel(problem: &ChannelProblem, p: &P) -> Result<ChannelSolution, Str
         Err(QmrFailure::Breakdown { quantity, value, iteration }) => {
             Err(format!("QMR broke down in iteration {iteration} ({quantity} = {value:e}); {ADVICE}"))
         }
-        Err(QmrFailure::NotConverged { iterations, residual }) => Err(format!(
-            "QMR did not converge in {iterations} iterations (relative residual {residual:.1e} > tolerance {:e}); \
-             {ADVICE}",
-            p.tolerance
+        // Short of the tolerance but close enough that the profile cannot tell: kept, and the
+        // node warns (from the diagnostics, where the residual is recorded).
+        Err(QmrFailure::NotConverged { iterations, residual, x }) if residual <= p.accept_residual => {
+            Ok(ChannelSolution { weights: x, iterations, residual })
+        }
+        Err(QmrFailure::NotConverged { iterations, residual, .. }) => Err(format!(
+            "QMR did not converge in {iterations} iterations (relative residual {residual:.1e} > accept_residual \
+             {:e}); {ADVICE}",
+            p.accept_residual
         )),
     }
 }
@@ -241,7 +247,8 @@ impl Node for QmrSolve {
     }
 
     fn version(&self) -> u32 {
-        bssrdf_api::compose_version(1, &[crate::solve::normal::VERSION])
+        // 2: a result short of the tolerance but within accept_residual is kept, with a warning.
+        bssrdf_api::compose_version(2, &[crate::solve::normal::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -258,6 +265,12 @@ impl Node for QmrSolve {
                 "tolerance",
                 1e-12,
                 "Stop when ||A^T b - A^T A x|| / ||A^T b|| falls below this (the QMR-updated residual).",
+            ),
+            ParamSpec::float(
+                "accept_residual",
+                1e-6,
+                "A result that has not reached `tolerance` within max_iterations is kept, with a warning, while its \
+                 relative residual is at most this (far below what changes a profile); above it the node fails.",
             ),
             ParamSpec::int("max_iterations", 0, "Iteration limit; 0 means 20 times the number of unknowns."),
             ParamSpec::float(
@@ -283,7 +296,23 @@ impl Node for QmrSolve {
             ("tolerance", json!(p.tolerance)),
             ("drop_tolerance", json!(p.drop_tolerance)),
         ];
-        normal::solve_system(system, p.drop_tolerance, header, |problem| solve_channel(problem, &p))
+        let out = normal::solve_system(system, p.drop_tolerance, header, |problem| solve_channel(problem, &p))?;
+        if let Some(Value::Record(Record(diagnostics))) = out.get("diagnostics") {
+            for channel in diagnostics["channels"].as_array().into_iter().flatten() {
+                let residual = channel["residual"].as_f64().unwrap_or(0.0);
+                if residual > p.tolerance {
+                    ctx.warn(format!(
+                        "channel {}: QMR stopped after {} iterations at a relative residual of {residual:.1e}, above \
+                         its tolerance {:e} but within accept_residual {:e}: the profile is kept",
+                        channel["channel"].as_str().unwrap_or("?"),
+                        channel["iterations"],
+                        p.tolerance,
+                        p.accept_residual
+                    ));
+                }
+            }
+        }
+        Ok(out)
     }
 }
 
@@ -415,10 +444,18 @@ mod tests {
         let a = Matrix { rows: n, cols: m, data };
         let b = mul(&a, &[1.0; 10]);
         let sys = system(vec![(a.clone(), b.clone()), (a, b)]);
-        let err = run(&QmrSolve, &[("max_iterations", int(3))], vec![("system", Value::System(sys))]).unwrap_err();
+        let strict = [("max_iterations", int(3)), ("accept_residual", float(1e-12))];
+        let err = run(&QmrSolve, &strict, vec![("system", Value::System(sys.clone()))]).unwrap_err();
         let msg = err.message;
         assert!(msg.starts_with("channel r: QMR did not converge in 3 iterations (relative residual "), "{msg}");
-        assert!(msg.contains("> tolerance 1e-12") && msg.contains("basis.count") && msg.contains("dense_solve"));
+        assert!(msg.contains("> accept_residual 1e-12") && msg.contains("basis.count") && msg.contains("dense_solve"));
+        // Short of the tolerance but within accept_residual: kept, with a warning per channel.
+        let lenient = [("max_iterations", int(3)), ("accept_residual", float(0.9))];
+        let (out, warnings) =
+            crate::testing::run_warned(&QmrSolve, &lenient, vec![("system", Value::System(sys))]).unwrap();
+        assert!(out.contains_key("profile"));
+        assert_eq!(warnings.len(), 2, "{warnings:?}");
+        assert!(warnings[0].contains("channel r: QMR stopped after 3 iterations"), "{warnings:?}");
     }
 
     #[test]

@@ -12,12 +12,12 @@
 //! - [`session`]: one call that loads, validates, runs and writes outputs (used by the CLI,
 //!   `sweep`, `explain` and tests)
 //! - [`explain`], [`dot`], [`catalog`], [`sweep`]: the other commands
-//! - [`testing`]: an event log of a run, for tests
+//! - `testing` (feature `testing`): an event log of a run and fixture node kinds, for tests
 //!
 //! ```no_run
 //! use bssrdf::session::{Session, RunConfig};
-//! let mut registry = bssrdf_api::Registry::new();
-//! bssrdf_nodes::register_all(&mut registry);
+//! // The binary fills the registry with the pipeline's kinds (`bssrdf_nodes::register_all`).
+//! let registry = bssrdf_api::Registry::new();
 //! let session = Session::new(registry);
 //! let request = session.request("graphs/controlled.ron", &["capture.dir=examples/marble-ellipsoid".into()], &[]);
 //! let out = session.run(&request, &RunConfig::default()).unwrap();
@@ -36,5 +36,6 @@ pub mod session;
 pub mod spans;
 pub mod store;
 pub mod sweep;
+#[cfg(any(test, feature = "testing"))]
 pub mod testing;
 pub mod validate;
