@@ -31,7 +31,8 @@
 
 /// The version of the pair kernel, its binning and the source weights: composed into the version of every kind that runs this code;
 /// bump it when a change here changes any result.
-pub const VERSION: u32 = 1;
+// 2: the weight basis solves its Gram matrix with the shared Cholesky (rounding-level changes).
+pub const VERSION: u32 = 2;
 
 use bssrdf_api::{Grid, Irradiance, NodeError, Surface};
 
@@ -559,31 +560,18 @@ impl WeightBasis {
     }
 }
 
-/// Coefficients of channel c's least-squares fit by `basis` (normal equations, at most 3x3).
+/// Coefficients of channel c's least-squares fit by `basis` (normal equations, at most 3x3,
+/// by the shared Cholesky: the basis channels are independent by construction, so their
+/// Gram matrix is positive definite).
 fn solve_gram(g: &[[f64; 3]; 3], basis: &[usize], c: usize) -> [f64; 3] {
+    use crate::solve::normal::{back_substitute_transposed, cholesky_semidefinite, forward_substitute};
     let n = basis.len();
-    let mut a = [[0f64; 4]; 3];
-    for (i, &p) in basis.iter().enumerate() {
-        for (j, &q) in basis.iter().enumerate() {
-            a[i][j] = g[p][q];
-        }
-        a[i][3] = g[p][c];
-    }
-    // Gaussian elimination; the basis channels are independent by construction.
-    for col in 0..n {
-        let pivot = (col..n).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs())).unwrap_or(col);
-        a.swap(col, pivot);
-        for row in 0..n {
-            if row != col && a[col][col] != 0.0 {
-                let f = a[row][col] / a[col][col];
-                let pivot_row = a[col];
-                for (x, p) in a[row].iter_mut().zip(pivot_row).skip(col) {
-                    *x -= f * p;
-                }
-            }
-        }
-    }
-    std::array::from_fn(|i| if i < n && a[i][i] != 0.0 { a[i][3] / a[i][i] } else { 0.0 })
+    let gram: Vec<f64> = (0..n * n).map(|e| g[basis[e / n]][basis[e % n]]).collect();
+    let l = cholesky_semidefinite(&gram, n, 1e-300);
+    let mut beta: Vec<f64> = basis.iter().map(|&p| g[p][c]).collect();
+    forward_substitute(&l, n, &mut beta);
+    back_substitute_transposed(&l, n, &mut beta);
+    std::array::from_fn(|i| beta.get(i).copied().unwrap_or(0.0))
 }
 
 /// Squared norm of channel c's weights left after the least-squares fit by `basis`.

@@ -819,9 +819,10 @@ mod tests {
             .collect()
     }
 
-    /// Least squares by the normal equations, Gaussian elimination with partial pivoting,
-    /// over the columns not in `dropped` (their weights are exactly 0).
+    /// Least squares by the normal equations (the shared Cholesky), over the columns not in
+    /// `dropped` (their weights are exactly 0).
     fn least_squares(a: &Matrix, b: &[f64], dropped: &[usize]) -> Vec<f64> {
+        use crate::solve::normal::{back_substitute_transposed, cholesky, forward_substitute};
         let cols: Vec<usize> = (0..a.cols).filter(|h| !dropped.contains(h)).collect();
         let n = cols.len();
         let mut m = vec![vec![0.0; n + 1]; n];
@@ -833,21 +834,11 @@ mod tests {
                 m[p][n] += a.get(i, hp) * bi;
             }
         }
-        for k in 0..n {
-            let piv = (k..n).max_by(|&x, &y| m[x][k].abs().total_cmp(&m[y][k].abs())).unwrap();
-            m.swap(k, piv);
-            let pivot_row = m[k].clone();
-            for row in m.iter_mut().skip(k + 1) {
-                let f = row[k] / pivot_row[k];
-                for (x, p) in row.iter_mut().zip(&pivot_row).skip(k) {
-                    *x -= f * p;
-                }
-            }
-        }
-        let mut x = vec![0.0; n];
-        for k in (0..n).rev() {
-            x[k] = (m[k][n] - (k + 1..n).map(|j| m[k][j] * x[j]).sum::<f64>()) / m[k][k];
-        }
+        let gram: Vec<f64> = (0..n * n).map(|e| m[e / n][e % n]).collect();
+        let l = cholesky(&gram, n, 0.0).expect("the kept columns are independent");
+        let mut x: Vec<f64> = (0..n).map(|p| m[p][n]).collect();
+        forward_substitute(&l, n, &mut x);
+        back_substitute_transposed(&l, n, &mut x);
         let mut w = vec![0.0; a.cols];
         for (p, &h) in cols.iter().enumerate() {
             w[h] = x[p];
