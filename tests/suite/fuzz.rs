@@ -135,6 +135,33 @@ fn no_panic(what: &str, path: &Path, keep: &Path, read: impl FnOnce(&Path)) {
     }
 }
 
+/// Write `count` mutants of `seed` as `mutant-K.EXT` and read each; the number tried.
+#[allow(clippy::too_many_arguments)]
+fn try_mutants(
+    seed: &[u8],
+    count: usize,
+    ext: &str,
+    text: bool,
+    rng: &mut Rng,
+    dir: &Path,
+    what: &str,
+    read: impl Fn(&Path),
+) -> usize {
+    for k in 0..count {
+        let path = dir.join(format!("mutant-{k}.{ext}"));
+        std::fs::write(&path, mutate(seed, rng, text)).unwrap();
+        no_panic(what, &path, dir, &read);
+    }
+    count
+}
+
+/// The 24 x 16 pixels of `grid` from (90, 90) on: a seed small enough to decode fast.
+fn crop<T: Copy>(grid: &bssrdf_api::Grid<T>) -> bssrdf_api::Grid<T> {
+    let data =
+        (0..16).flat_map(|r| (0..24).map(move |c| (r, c))).map(|(r, c)| grid.data[(90 + r) * grid.width + 90 + c]);
+    bssrdf_api::Grid::from_vec(24, 16, data.collect())
+}
+
 fn registry() -> Registry {
     let mut registry = Registry::new();
     bssrdf_nodes::register_all(&mut registry);
@@ -165,12 +192,7 @@ fn mutated_graph_files_give_errors_never_panics() {
     let mut tried = 0;
     for seed in &seeds {
         let bytes = std::fs::read(seed).unwrap();
-        for k in 0..1000 {
-            let path = tmp.path().join(format!("mutant-{k}.ron"));
-            std::fs::write(&path, mutate(&bytes, &mut rng, true)).unwrap();
-            no_panic("the graph loader", &path, tmp.path(), plan);
-            tried += 1;
-        }
+        tried += try_mutants(&bytes, 1000, "ron", true, &mut rng, tmp.path(), "the graph loader", plan);
     }
     println!("{tried} mutated graph files, no panic");
 }
@@ -183,29 +205,15 @@ fn mutated_images_mattes_and_depth_maps_give_errors_never_panics() {
     let small = tmp.path().join("seeds");
     std::fs::create_dir(&small).unwrap();
     let image = imageio::read_rgb(&example.join("image.exr")).unwrap();
-    let crop = bssrdf_api::Grid::from_vec(
-        24,
-        16,
-        (0..16)
-            .flat_map(|r| (0..24).map(move |c| (r, c)))
-            .map(|(r, c)| image.data[(90 + r) * image.width + 90 + c])
-            .collect(),
-    );
-    std::fs::write(small.join("image.exr"), imageio::encode_rgb_exr(&crop).unwrap()).unwrap();
-    let rgb8: Vec<u8> = crop.data.iter().flat_map(|p| p.map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8)).collect();
+    let small_image = crop(&image);
+    std::fs::write(small.join("image.exr"), imageio::encode_rgb_exr(&small_image).unwrap()).unwrap();
+    let rgb8: Vec<u8> = small_image.data.iter().flat_map(|p| p.map(|v| (v.clamp(0.0, 1.0) * 255.0) as u8)).collect();
     let png = imageio::encode_png_rgb8(24, 16, &rgb8).unwrap();
     std::fs::write(small.join("image.png"), &png).unwrap();
     let gray: Vec<u8> = rgb8.chunks(3).map(|p| if p[1] > 8 { 255 } else { 0 }).collect();
     std::fs::write(small.join("matte.png"), imageio::encode_png_gray8(24, 16, &gray).unwrap()).unwrap();
     let depth = imageio::read_single_channel_exr(&example.join("depth.exr")).unwrap();
-    let depth_crop = bssrdf_api::Grid::from_vec(
-        24,
-        16,
-        (0..16)
-            .flat_map(|r| (0..24).map(move |c| (r, c)))
-            .map(|(r, c)| depth.data[(90 + r) * depth.width + 90 + c])
-            .collect(),
-    );
+    let depth_crop = crop(&depth);
     std::fs::write(small.join("depth.exr"), imageio::encode_scalar_exr(&depth_crop, "Y").unwrap()).unwrap();
     if let Some(hdr) = ["groundtruth/apple-sphere-key/image.hdr"]
         .iter()
@@ -235,12 +243,7 @@ fn mutated_images_mattes_and_depth_maps_give_errors_never_panics() {
             println!("skipping {seed}: no seed file (../shared is missing)");
             continue;
         };
-        for k in 0..600 {
-            let path = tmp.path().join(format!("mutant-{k}.{ext}"));
-            std::fs::write(&path, mutate(&bytes, &mut rng, false)).unwrap();
-            no_panic(what, &path, tmp.path(), read);
-            tried += 1;
-        }
+        tried += try_mutants(&bytes, 600, ext, false, &mut rng, tmp.path(), what, read);
     }
     println!("{tried} mutated image files, no panic");
 }
