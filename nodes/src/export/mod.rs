@@ -10,6 +10,7 @@
 use bssrdf_api::Registry;
 
 pub mod export_material;
+mod formats;
 
 pub fn register(registry: &mut Registry) {
     registry.register(export_material::ExportMaterial);
