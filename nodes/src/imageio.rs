@@ -119,7 +119,7 @@ impl Budget {
     /// A budget of `megapixels` million pixels (2^20), checked as the parameter
     /// [`Budget::PARAM`].
     pub fn megapixels(megapixels: f64) -> Result<Budget, NodeError> {
-        if !(megapixels.is_finite() && megapixels >= 1.0 && megapixels <= Self::MAX_MEGAPIXELS) {
+        if !(1.0..=Self::MAX_MEGAPIXELS).contains(&megapixels) {
             return Err(NodeError::param(
                 Self::PARAM,
                 format!("must be between 1 and {} (million pixels), got {megapixels}", Self::MAX_MEGAPIXELS),

@@ -158,7 +158,7 @@ impl Node for DipoleFit {
             })
             .collect::<Result<_, NodeError>>()?;
 
-        if let Some((c, f)) = fits.iter().enumerate().find(|(_, f)| !(f.residual <= NO_FIT)) {
+        if let Some((c, f)) = fits.iter().enumerate().find(|(_, f)| f.residual.is_nan() || f.residual > NO_FIT) {
             return Err(NodeError::input(
                 "profile",
                 format!(
