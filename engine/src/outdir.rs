@@ -10,7 +10,7 @@
 //!
 //! While the renames run, `run.json` is absent: a folder without it is not a finished run.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
 use std::path::{Component, Path, PathBuf};
 use std::time::{Duration, SystemTime};
@@ -27,6 +27,35 @@ const STALE_STAGING: Duration = Duration::from_secs(10 * 60);
 pub struct OutputFile {
     pub name: String,
     pub bytes: Vec<u8>,
+}
+
+/// The files of one run, by the node that writes each: two nodes writing one file, or a node
+/// writing `run.json` (the run's own record), would silently replace one another. `check`
+/// claims the names kinds declare; the session claims the files a run produced.
+#[derive(Default)]
+pub struct FileOwners<'a> {
+    owner: BTreeMap<PathBuf, &'a str>,
+}
+
+impl<'a> FileOwners<'a> {
+    /// Record that `node` writes `name`; an error naming both nodes if another already does.
+    pub fn claim(&mut self, node: &'a str, name: &str) -> Result<(), String> {
+        // Names that differ only by `./` are one file.
+        let file = normalised(name);
+        if file == Path::new("run.json") {
+            return Err(format!(
+                "node `{node}` writes `run.json`, the run's own record in the output folder; give it another file name"
+            ));
+        }
+        match self.owner.insert(file.clone(), node) {
+            Some(first) => Err(format!(
+                "nodes `{first}` and `{node}` both write `{}` in the output folder, so one would replace the other; \
+                 give them different file names (their `file` or `name` parameter)",
+                file.display()
+            )),
+            None => Ok(()),
+        }
+    }
 }
 
 /// Whether `name` is a plain relative path that stays inside the folder.

@@ -156,11 +156,11 @@ impl Session {
     }
 }
 
-/// Two outputs of one run may not share a file name, and none may be `run.json`: one would
-/// silently replace the other. Checked before anything is written.
+/// Two outputs of one run may not share a file name, and none may be `run.json`
+/// ([`outdir::FileOwners`]). Checked before anything is written: `check` has already refused
+/// what the kinds declare, this catches what they did not.
 fn check_file_names(plan: &Plan, targets: &[execute::Target]) -> Result<(), SessionError> {
-    let mut owner: std::collections::BTreeMap<String, &str> = std::collections::BTreeMap::new();
-    owner.insert("run.json".to_string(), "");
+    let mut owners = outdir::FileOwners::default();
     for target in targets {
         let node = &plan.nodes[target.index].id;
         let names: Vec<String> = match target.value.as_ref() {
@@ -169,19 +169,7 @@ fn check_file_names(plan: &Plan, targets: &[execute::Target]) -> Result<(), Sess
             _ => Vec::new(),
         };
         for name in names {
-            // Names that differ only by `./` are one file.
-            let key = Path::new(&name).components().collect::<PathBuf>().to_string_lossy().to_string();
-            if let Some(first) = owner.insert(key.clone(), node) {
-                let who = if key == "run.json" {
-                    format!("node `{node}` writes `run.json`, the run's own record, in the output folder")
-                } else {
-                    format!("nodes `{first}` and `{node}` both write `{key}` in the output folder")
-                };
-                return Err(SessionError::Io(format!(
-                    "{who}, so one would replace the other: give them different file names (their `file` or \
-                     `name` parameter)"
-                )));
-            }
+            owners.claim(node, &name).map_err(SessionError::Io)?;
         }
     }
     Ok(())

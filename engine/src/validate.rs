@@ -311,32 +311,12 @@ fn edit_distance(a: &str, b: &str) -> usize {
 /// Two nodes that would write one file of the output folder (or a node that would write
 /// `run.json`, the run's own record): one would silently replace the other.
 fn check_output_files(doc: &GraphDoc, file: &Path, nodes: &[PlanNode], diags: &mut Diagnostics) {
-    let err = |pos, msg: String| Diagnostic::error(file, pos, msg);
-    let mut owner: BTreeMap<std::path::PathBuf, &str> = BTreeMap::new();
+    let mut owners = crate::outdir::FileOwners::default();
     for node in nodes {
         let index = doc.nodes.iter().position(|d| d.id == node.id).unwrap_or_default();
         for name in node.kind.output_files(&node.params) {
-            // Names that differ only by `./` are one file.
-            let file: std::path::PathBuf = std::path::Path::new(&name).components().collect();
-            let pos = doc.pos(index, Some("params"), None);
-            if file == std::path::Path::new("run.json") {
-                diags.push(err(
-                    pos,
-                    format!(
-                        "node `{}` writes `run.json`, the run's own record in the output folder; give it another file name",
-                        node.id
-                    ),
-                ));
-            } else if let Some(first) = owner.insert(file.clone(), &node.id) {
-                diags.push(err(
-                    pos,
-                    format!(
-                        "nodes `{first}` and `{}` both write `{}` in the output folder, so one would replace the \
-                         other; give them different file names (their `file` or `name` parameter)",
-                        node.id,
-                        file.display()
-                    ),
-                ));
+            if let Err(problem) = owners.claim(&node.id, &name) {
+                diags.push(Diagnostic::error(file, doc.pos(index, Some("params"), None), problem));
             }
         }
     }

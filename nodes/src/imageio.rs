@@ -296,8 +296,12 @@ pub const MAX_RADIANCE: f32 = 1e12;
 /// undershoot) are set to 0, with a warning that says how many and how negative.
 pub fn read_radiance(path: &Path, budget: Budget) -> Result<(Image, Option<String>), NodeError> {
     let mut image = read_rgb_within(path, budget)?;
-    let values = || image.data.iter().flatten();
-    let peak = values().cloned().fold(0f32, f32::max);
+    let (mut peak, mut lowest, mut negative) = (0f32, 0f32, 0usize);
+    for &v in image.data.iter().flatten() {
+        peak = peak.max(v);
+        lowest = lowest.min(v);
+        negative += usize::from(v < 0.0);
+    }
     if peak > MAX_RADIANCE {
         return Err(NodeError::file(
             path,
@@ -314,10 +318,10 @@ pub fn read_radiance(path: &Path, budget: Budget) -> Result<(Image, Option<Strin
              check that it is the right file and its exposure",
         ));
     }
-    let negative = values().filter(|v| **v < 0.0).count();
-    let lowest = values().cloned().fold(0f32, f32::min);
-    for v in image.data.iter_mut().flatten() {
-        *v = v.max(0.0);
+    if negative > 0 {
+        for v in image.data.iter_mut().flatten() {
+            *v = v.max(0.0);
+        }
     }
     let warning = (negative > 0).then(|| {
         format!(

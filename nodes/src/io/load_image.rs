@@ -53,8 +53,8 @@ impl Node for LoadImage {
     }
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
         let p = ctx.params::<P>()?;
-        let (image, negative) = imageio::read_radiance(&p.path()?, imageio::Budget::megapixels(p.max_megapixels)?)?;
         let path = p.path()?;
+        let (image, negative) = imageio::read_radiance(&path, imageio::Budget::megapixels(p.max_megapixels)?)?;
         for warning in imageio::eight_bit_warning(&path, "parameter `path`: the image").into_iter().chain(negative) {
             ctx.warn(warning);
         }
