@@ -65,8 +65,9 @@ impl Node for DipoleFit {
 
     fn version(&self) -> u32 {
         // 8: a system without projection and a coefficient on its search bound are warnings;
-        // 9: a poor fit is one too; 10: a fit that explains nothing is an error.
-        bssrdf_api::compose_version(10, &[crate::optics::VERSION, crate::solve::normal::VERSION])
+        // 9: a poor fit is one too; 10: a fit that explains nothing is an error; 11: an albedo
+        // on its bound names the depth scale.
+        bssrdf_api::compose_version(11, &[crate::optics::VERSION, crate::solve::normal::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -308,8 +309,9 @@ fn bound_warnings(c: usize, f: &Fit, unit: &str) -> Vec<String> {
             "Check that the profile's distances are in {unit}, as it says, and that its support covers \
              the decay"
         ),
-        "Check the profile's tail (and, for a single image, the estimated shape, whose errors push the \
-         albedo to 1)"
+        "Check the profile's tail. For a single image, the estimated shape moves the albedo most, above all \
+         its depth, which a matte does not give: if the object is flatter or deeper than it is narrow, set \
+         `depth_scale` of `depth_layers` to its depth over its narrowest width"
             .to_string(),
     ];
     // Extinctions span decades; albedos near the ends differ in the ninth digit.

@@ -300,8 +300,9 @@ impl Node for DenseSolve {
          \"nnls\", meant for the few tens of basis functions of a profile), or with x non-negative and \
          non-increasing in basis order (method \"monotone\": the best profile of that shape in the image's own \
          least-squares sense, an NNLS in the differences of x). The diagnostics record reports the \
-         relative residual of the normal equations (not zero for nnls when constraints are active) and the \
-         condition numbers of A^T A before and after Jacobi scaling."
+         relative residual of the normal equations (not zero for nnls when constraints are active), the \
+         photo's (`image_residual`, ||A x - b|| / ||b||, a warning above 20 %) and the condition numbers of A^T A \
+         before and after Jacobi scaling."
     }
 
     fn version(&self) -> u32 {
@@ -345,7 +346,7 @@ impl Node for DenseSolve {
         let header =
             [("solver", json!("dense")), ("method", json!(p.method)), ("drop_tolerance", json!(p.drop_tolerance))];
         let method = p.method.clone();
-        normal::solve_system(system, p.drop_tolerance, header, |problem| match method.as_str() {
+        normal::solve_system(ctx, system, p.drop_tolerance, header, |problem| match method.as_str() {
             "nnls" => solve_nnls(problem),
             "monotone" => solve_monotone(problem),
             _ => solve_qr(problem),
@@ -408,6 +409,42 @@ mod tests {
         assert_eq!(diag["method"], "qr");
         assert_eq!(diag["channels"][0]["iterations"], 1);
         assert!(diag["channels"][0]["residual"].as_f64().unwrap() < 1e-10);
+    }
+
+    #[test]
+    fn a_photo_the_profile_cannot_explain_is_reported_and_warned_of() {
+        let a = random_matrix(60, 4, 5);
+        let w = [1.0, 0.5, 0.25, 0.1];
+        let fitted = mul(&a, &w);
+        // A photo the basis explains up to small noise, and one it cannot (alternating
+        // signs lie outside the span of four positive columns).
+        let noisy: Vec<f64> =
+            fitted.iter().enumerate().map(|(i, v)| v * (1.0 + 0.01 * ((i % 3) as f64 - 1.0))).collect();
+        let alien: Vec<f64> =
+            fitted.iter().enumerate().map(|(i, v)| if i % 2 == 0 { 2.0 * v } else { 0.1 * v }).collect();
+        for (b, warned) in [(noisy, false), (alien, true)] {
+            let expected = {
+                let x = profile_weights(
+                    &run(&DenseSolve, &[], vec![("system", Value::System(system(vec![(a.clone(), b.clone())])))])
+                        .unwrap(),
+                )[0]
+                .clone();
+                normal::image_residual(&a, &b, &x)
+            };
+            let (out, warnings) = crate::testing::run_warned(
+                &DenseSolve,
+                &[],
+                vec![("system", Value::System(system(vec![(a.clone(), b.clone())])))],
+            )
+            .unwrap();
+            let reported = diagnostics(&out)["channels"][0]["image_residual"].as_f64().unwrap();
+            assert!((reported - expected).abs() < 1e-12, "{reported} vs {expected}");
+            assert_eq!(reported > normal::UNEXPLAINED_WARNING, warned, "residual {reported}");
+            assert_eq!(warnings.len(), usize::from(warned), "{warnings:?}");
+            if warned {
+                assert!(warnings[0].contains("channel r") && warnings[0].contains("unexplained"), "{}", warnings[0]);
+            }
+        }
     }
 
     #[test]

@@ -9,10 +9,18 @@
 /// The version of column dropping, the normal equations, Cholesky and condition numbers: composed into the version of every kind that runs this code;
 /// bump it when a change here changes any result.
 // 2: the passive-set solves of nnls_gram use the shared Cholesky (rounding-level changes).
-pub const VERSION: u32 = 2;
+// 3: the diagnostics report `image_residual`, and a large one is a warning.
+pub const VERSION: u32 = 3;
+
+/// The share of the photo a profile may leave unexplained (`image_residual`, relative RMS)
+/// before the solver warns: with the true shape and light of a path-traced capture the
+/// model explains all but 5-17 %; more says the shape, the light or an assumption is off.
+pub(crate) const UNEXPLAINED_WARNING: f64 = 0.2;
 
 use bssrdf_api::node::Outputs;
-use bssrdf_api::{ChannelProfile, LinearSystem, Matrix, NodeError, PortSpec, Profile, Record, Value, ValueType};
+use bssrdf_api::{
+    ChannelProfile, LinearSystem, Matrix, NodeError, PortSpec, Profile, Record, RunContext, Value, ValueType,
+};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par, Side};
 use rayon::prelude::*;
@@ -32,7 +40,8 @@ pub(crate) fn outputs() -> Vec<PortSpec> {
         PortSpec::output(
             "diagnostics",
             ValueType::Record,
-            "Per channel: iterations, residuals, condition numbers, dropped columns.",
+            "Per channel: iterations, residuals (of the normal equations, and `image_residual`: the share of the \
+             photo the profile leaves unexplained, ||A x - b|| / ||b||), condition numbers, dropped columns.",
         ),
     ]
 }
@@ -362,6 +371,18 @@ pub(crate) fn json_number(x: f64) -> Json {
     }
 }
 
+/// `||A x - b|| / ||b||` (or `||A x||` when b = 0): how much of the photo the solution leaves
+/// unexplained, whatever the solver's own stopping measure.
+pub(crate) fn image_residual(a: &Matrix, b: &[f64], x: &[f64]) -> f64 {
+    let r = (0..a.rows).map(|i| dot(a.row(i), x) - b[i]).map(|d| d * d).sum::<f64>().sqrt();
+    let scale = norm(b);
+    if scale > 0.0 {
+        r / scale
+    } else {
+        r
+    }
+}
+
 /// Everything a solver may need about one channel.
 pub(crate) struct ChannelProblem<'a> {
     pub a: &'a Matrix,
@@ -382,8 +403,11 @@ pub(crate) struct ChannelSolution {
 
 /// Validate `system`, solve each channel with `solve` (channels in parallel) and build the
 /// `profile` and `diagnostics` outputs. `header` holds the solver's fields of the record
-/// (at least `"solver"`); `solve` returns an error message without the channel prefix.
+/// (at least `"solver"`); `solve` returns an error message without the channel prefix. A
+/// channel whose profile leaves more than [`UNEXPLAINED_WARNING`] of the photo unexplained
+/// is a warning on `ctx`.
 pub(crate) fn solve_system<F>(
+    ctx: &RunContext,
     system: &LinearSystem,
     drop_tolerance: f64,
     header: impl IntoIterator<Item = (&'static str, Json)>,
@@ -419,6 +443,8 @@ where
                 )));
             }
             let true_residual = problem.normal.relative_residual(&solution.weights);
+            let weights = problem.columns.expand(&solution.weights);
+            let fit = image_residual(problem.a, problem.b, &weights);
             let cond = condition_number(problem.normal.k, &problem.normal.g);
             let cond_pre =
                 problem.normal.jacobi_scaled().map_or(f64::INFINITY, |s| condition_number(problem.normal.k, &s));
@@ -435,12 +461,13 @@ where
                 "iterations": solution.iterations,
                 "residual": json_number(solution.residual),
                 "true_residual": json_number(true_residual),
+                "image_residual": json_number(fit),
                 "condition_number": json_number(cond),
                 "condition_number_preconditioned": json_number(cond_pre),
                 "kept_columns": problem.columns.kept.len(),
                 "dropped_columns": problem.columns.dropped,
             });
-            Ok((problem.columns.expand(&solution.weights), report))
+            Ok((weights, report))
         })
         .collect();
 
@@ -449,6 +476,16 @@ where
     // In channel order, so that the reported error does not depend on scheduling.
     for result in results {
         let (weights, report) = result?;
+        if let Some(unexplained) = report["image_residual"].as_f64().filter(|r| *r > UNEXPLAINED_WARNING) {
+            ctx.warn(format!(
+                "channel {}: the profile leaves {:.0} % of the photo unexplained (relative RMS of A x - b over the \
+                 usable pixels; above {:.0} %): the shape, the light or an assumption (one homogeneous, optically \
+                 thick material, no ambient light) does not fit this photo, so the profile is doubtful",
+                report["channel"].as_str().unwrap_or("?"),
+                100.0 * unexplained,
+                100.0 * UNEXPLAINED_WARNING
+            ));
+        }
         channels.push(ChannelProfile { raw: Some((system.basis, weights)), smooth: None, dipole: None });
         reports.push(report);
     }

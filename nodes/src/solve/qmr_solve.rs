@@ -296,7 +296,7 @@ impl Node for QmrSolve {
             ("tolerance", json!(p.tolerance)),
             ("drop_tolerance", json!(p.drop_tolerance)),
         ];
-        let out = normal::solve_system(system, p.drop_tolerance, header, |problem| solve_channel(problem, &p))?;
+        let out = normal::solve_system(ctx, system, p.drop_tolerance, header, |problem| solve_channel(problem, &p))?;
         if let Some(Value::Record(Record(diagnostics))) = out.get("diagnostics") {
             for channel in diagnostics["channels"].as_array().into_iter().flatten() {
                 let residual = channel["residual"].as_f64().unwrap_or(0.0);
