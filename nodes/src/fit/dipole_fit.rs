@@ -17,8 +17,8 @@
 
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{
-    ChannelProfile, ChannelSystem, DipoleParams, LinearSystem, Node, NodeError, ParamSpec, Params, PortSpec, Profile,
-    Record, RunContext, Scalar, Value, ValueType,
+    ChannelProfile, ChannelSystem, DipoleParams, DistanceUnit, LinearSystem, Node, NodeError, ParamSpec, Params,
+    PortSpec, Profile, Record, RunContext, Scalar, Value, ValueType,
 };
 use rayon::prelude::*;
 use serde::Deserialize;
@@ -66,8 +66,8 @@ impl Node for DipoleFit {
     fn version(&self) -> u32 {
         // 8: a system without projection and a coefficient on its search bound are warnings;
         // 9: a poor fit is one too; 10: a fit that explains nothing is an error; 11: an albedo
-        // on its bound names the depth scale.
-        bssrdf_api::compose_version(11, &[crate::optics::VERSION, crate::solve::normal::VERSION])
+        // on its bound names the depth scale; 12: the `truth` input.
+        bssrdf_api::compose_version(12, &[crate::optics::VERSION, crate::solve::normal::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -80,6 +80,11 @@ impl Node for DipoleFit {
                  with the estimator",
             ),
             PortSpec::optional("eta", ValueType::Scalar, "relative index of refraction; wins over the parameter"),
+            PortSpec::optional(
+                "truth",
+                ValueType::Record,
+                "the true material (load_capture's `truth`); when known, the record compares the fit with it",
+            ),
         ]
     }
 
@@ -90,7 +95,9 @@ impl Node for DipoleFit {
                 ValueType::Record,
                 "reduced_albedo, reduced_extinction_per_U, sigma_s_prime_per_U, sigma_a_per_U (per channel, U the \
                  distance_unit: mm, or object_width for a single-image profile), eta, distance_unit, fit_residual \
-                 (relative, per channel), amplitude (per channel), method",
+                 (relative, per channel), amplitude (per channel), method; with a known `truth`, also `truth` \
+                 (its reduced_albedo and reduced_extinction_per_mm) and `error_percent` (100 (fit - truth) / truth \
+                 per channel: reduced_albedo, and reduced_extinction for a profile in mm)",
             ),
             PortSpec::output("profile", ValueType::Profile, "the input profile with `dipole` set per channel"),
         ]
@@ -202,6 +209,10 @@ impl Node for DipoleFit {
             ("amplitude".to_string(), per(|f| f.amplitude)),
             ("method".to_string(), serde_json::json!(method)),
         ]));
+        let record = match ctx.optional_input::<Record>("truth")? {
+            Some(Record(truth)) => compare_with_truth(record, truth, &fits, profile.unit)?,
+            None => record,
+        };
         let mut out = profile.clone();
         for (ch, f) in out.channels.iter_mut().zip(&fits) {
             ch.dipole = Some(f.dipole);
@@ -298,6 +309,53 @@ const POOR_FIT: f64 = 0.1;
 /// A fit whose relative residual exceeds this explains nothing: an error, so that nothing
 /// (no export) is made from it.
 const NO_FIT: f64 = 0.9;
+
+/// `record` with the true coefficients and the fit's percentage errors added, when `truth`
+/// (load_capture's record) is known. An extinction per object width has no true value to meet
+/// (the capture's is per mm), so only the albedo is compared then.
+fn compare_with_truth(
+    mut record: serde_json::Value,
+    truth: &serde_json::Value,
+    fits: &[Fit],
+    unit: DistanceUnit,
+) -> Result<serde_json::Value, NodeError> {
+    if truth["known"] != true {
+        return Ok(record);
+    }
+    let numbers = |name: &str| -> Result<Vec<f64>, NodeError> {
+        truth[name]
+            .as_array()
+            .filter(|a| a.len() == fits.len())
+            .and_then(|a| a.iter().map(serde_json::Value::as_f64).collect::<Option<Vec<f64>>>())
+            .filter(|v| v.iter().all(|x| x.is_finite() && *x > 0.0))
+            .ok_or_else(|| {
+                NodeError::input("truth", format!("`{name}` must be {} positive numbers, one per channel", fits.len()))
+            })
+    };
+    let percent = |fit: Vec<f64>, truth: &[f64]| -> Vec<f64> {
+        fit.iter().zip(truth).map(|(f, t)| 100.0 * (f - t) / t).collect()
+    };
+    let albedo = numbers("reduced_albedo")?;
+    let extinction = numbers("reduced_extinction_per_mm")?;
+    let mut errors = serde_json::Map::new();
+    errors.insert(
+        "reduced_albedo".into(),
+        serde_json::json!(percent(fits.iter().map(|f| f.dipole.reduced_albedo()).collect(), &albedo)),
+    );
+    if unit == DistanceUnit::Mm {
+        errors.insert(
+            "reduced_extinction".into(),
+            serde_json::json!(percent(fits.iter().map(|f| f.dipole.sigma_t_prime()).collect(), &extinction)),
+        );
+    }
+    record["truth"] = serde_json::json!({
+        "material": truth["material"],
+        "reduced_albedo": albedo,
+        "reduced_extinction_per_mm": extinction,
+    });
+    record["error_percent"] = serde_json::Value::Object(errors);
+    Ok(record)
+}
 
 /// What the user is told about channel `c` of a fit whose coefficient rests on the end of
 /// its search range: the data do not determine it.
@@ -1051,6 +1109,40 @@ mod tests {
                 assert!(ch.dipole.is_some());
             }
         }
+    }
+
+    #[test]
+    fn a_known_truth_adds_the_percentage_errors_to_the_record() {
+        let truth = material("apple").unwrap().dipoles(1.3);
+        let (system, profile) = synthetic(&truth, &[], true);
+        let truth_record = serde_json::json!({
+            "known": true,
+            "material": "apple",
+            "reduced_albedo": truth.iter().map(|d| d.reduced_albedo()).collect::<Vec<_>>(),
+            "reduced_extinction_per_mm": truth.iter().map(|d| d.sigma_t_prime()).collect::<Vec<_>>(),
+        });
+        let inputs = |truth: serde_json::Value| {
+            vec![
+                ("profile", Value::Profile(profile.clone())),
+                ("system", Value::System(system.clone())),
+                ("truth", Value::Record(Record(truth))),
+            ]
+        };
+        let (record, _) = fit_node(inputs(truth_record.clone()));
+        assert_eq!(record["truth"]["material"], "apple");
+        for (c, (ea, ee)) in errors(&record, &truth).into_iter().enumerate() {
+            let percent = |key: &str| record["error_percent"][key][c].as_f64().unwrap();
+            assert!((percent("reduced_albedo").abs() - 100.0 * ea).abs() < 1e-9, "{record}");
+            assert!((percent("reduced_extinction").abs() - 100.0 * ee).abs() < 1e-9, "{record}");
+        }
+        // Unknown truth: the record is the plain fit.
+        let (plain, _) = fit_node(inputs(serde_json::json!({ "known": false })));
+        assert!(plain.get("truth").is_none() && plain.get("error_percent").is_none(), "{plain}");
+        // A malformed truth names the port.
+        let mut bad = truth_record;
+        bad["reduced_albedo"] = serde_json::json!([1.0]);
+        let err = run(&DipoleFit, &[], inputs(bad)).unwrap_err().message;
+        assert!(err.contains("truth") && err.contains("reduced_albedo"), "{err}");
     }
 
     #[test]

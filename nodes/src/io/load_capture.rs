@@ -4,8 +4,8 @@ use std::path::{Path, PathBuf};
 
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{
-    DistanceUnit, Image, Light, LightSet, Mask, Node, NodeError, NormalMap, ParamSpec, Params, PortSpec, RunContext,
-    Scalar, Surface, Value, ValueType,
+    DistanceUnit, Image, Light, LightSet, Mask, Node, NodeError, NormalMap, ParamSpec, Params, PortSpec, Record,
+    RunContext, Scalar, Surface, Value, ValueType,
 };
 use serde::Deserialize;
 use serde_json::Value as Json;
@@ -48,6 +48,33 @@ pub(crate) struct Capture {
     pub surface: Surface,
     pub lights: LightSet,
     pub eta: f64,
+    pub truth: Option<Truth>,
+}
+
+/// The material a capture was made of, when its case.json says (a rendered or path-traced
+/// capture): what an estimate can be compared with.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Truth {
+    pub material: Option<String>,
+    pub sigma_s_prime_per_mm: [f64; 3],
+    pub sigma_a_per_mm: [f64; 3],
+}
+
+impl Truth {
+    /// The `truth` output: `known` false when case.json gives no coefficients.
+    pub fn record(truth: Option<&Truth>) -> Record {
+        let Some(t) = truth else { return Record(serde_json::json!({ "known": false })) };
+        let extinction: Vec<f64> = (0..3).map(|c| t.sigma_s_prime_per_mm[c] + t.sigma_a_per_mm[c]).collect();
+        let albedo: Vec<f64> = (0..3).map(|c| t.sigma_s_prime_per_mm[c] / extinction[c]).collect();
+        Record(serde_json::json!({
+            "known": true,
+            "material": t.material,
+            "sigma_s_prime_per_mm": t.sigma_s_prime_per_mm,
+            "sigma_a_per_mm": t.sigma_a_per_mm,
+            "reduced_extinction_per_mm": extinction,
+            "reduced_albedo": albedo,
+        }))
+    }
 }
 
 /// The fields of case.json a capture needs.
@@ -57,6 +84,7 @@ pub(crate) struct Case {
     pub irradiance: [f64; 3],
     pub mm_per_pixel: f64,
     pub eta: f64,
+    pub truth: Option<Truth>,
 }
 
 /// The pixel sizes a capture may have, in mm: far outside them the distances of Eq. 3 are
@@ -89,6 +117,34 @@ fn numbers<const N: usize>(v: &Json) -> Option<[f64; N]> {
         *o = item.as_f64().filter(|x| x.is_finite())?;
     }
     Some(out)
+}
+
+/// The true coefficients, if case.json gives them: both `sigma_s_prime_per_mm` (positive) and
+/// `sigma_a_per_mm` (non-negative), three numbers each, or neither.
+fn parse_truth(path: &Path, json: &Json) -> Result<Option<Truth>, NodeError> {
+    let present = |name: &str| json.get(name).is_some_and(|v| !v.is_null());
+    let (scattering, absorption) = ("sigma_s_prime_per_mm", "sigma_a_per_mm");
+    match (present(scattering), present(absorption)) {
+        (false, false) => return Ok(None),
+        (true, true) => {}
+        _ => {
+            return Err(NodeError::file(
+                path,
+                format!(
+                    "gives only one of `{scattering}` and `{absorption}`: give both (the true material) or neither"
+                ),
+            ))
+        }
+    }
+    let read = |name: &str, ok: fn(f64) -> bool, expected: &str| {
+        let v = &json[name];
+        numbers::<3>(v).filter(|x| x.iter().all(|&x| ok(x))).ok_or_else(|| invalid(path, name, expected, v))
+    };
+    Ok(Some(Truth {
+        material: json.get("material").and_then(Json::as_str).map(str::to_string),
+        sigma_s_prime_per_mm: read(scattering, |x| x > 0.0, "three positive numbers [r, g, b] per mm")?,
+        sigma_a_per_mm: read(absorption, |x| x >= 0.0, "three non-negative numbers [r, g, b] per mm")?,
+    }))
 }
 
 /// Parse case.json text; `path` is only for messages.
@@ -144,6 +200,7 @@ pub(crate) fn parse_case(path: &Path, text: &str) -> Result<Case, NodeError> {
         irradiance,
         mm_per_pixel,
         eta,
+        truth: parse_truth(path, &json)?,
     })
 }
 
@@ -202,7 +259,7 @@ pub(crate) fn read_capture_warned(dir: &Path, budget: imageio::Budget) -> Result
 
     let surface = Surface::mirrored(DistanceUnit::Mm, case.mm_per_pixel, matte.clone(), depth, NormalMap(normals));
     let lights = LightSet { lights: vec![Light { direction: case.direction, intensity: case.irradiance }] };
-    Ok((Capture { image, matte, surface, lights, eta: case.eta }, warnings))
+    Ok((Capture { image, matte, surface, lights, eta: case.eta, truth: case.truth }, warnings))
 }
 
 fn require(path: &Path, what: &str) -> Result<(), NodeError> {
@@ -250,12 +307,15 @@ impl Node for LoadCapture {
          eta). The surface is in mm with the back mirrored through z = 0 (the paper's \
          assumption); the single directional light is normalised. All files must have the \
          image's size, the matte must be neither empty nor everything, and every matte pixel \
-         needs a normal. An 8-bit image.png is decoded from sRGB, with a warning."
+         needs a normal. An 8-bit image.png is decoded from sRGB, with a warning. When case.json also \
+         gives the material (sigma_s_prime_per_mm and sigma_a_per_mm, as rendered and path-traced \
+         captures do), the `truth` output carries it, for comparison with the estimate."
     }
     fn version(&self) -> u32 {
         // 2: an 8-bit image is a warning of the result. 3: negative radiance is read as 0
         // with a warning; case.json's pixel size, irradiance and eta are held to physical ranges.
-        bssrdf_api::compose_version(3, &[crate::imageio::VERSION])
+        // 4: the `truth` output.
+        bssrdf_api::compose_version(4, &[crate::imageio::VERSION])
     }
     fn inputs(&self) -> Vec<PortSpec> {
         vec![]
@@ -267,6 +327,13 @@ impl Node for LoadCapture {
             PortSpec::output("surface", ValueType::Surface, "front depth and normals in mm, back mirrored"),
             PortSpec::output("lights", ValueType::LightSet, "the one directional light"),
             PortSpec::output("eta", ValueType::Scalar, "relative index of refraction"),
+            PortSpec::output(
+                "truth",
+                ValueType::Record,
+                "the material the capture was made of, when case.json gives sigma_s_prime_per_mm and \
+                 sigma_a_per_mm (known: true, with those, reduced_albedo and reduced_extinction_per_mm), else \
+                 known: false",
+            ),
         ]
     }
     fn params(&self) -> Vec<ParamSpec> {
@@ -290,6 +357,7 @@ impl Node for LoadCapture {
             ("surface".to_string(), Value::from(c.surface)),
             ("lights".to_string(), Value::from(c.lights)),
             ("eta".to_string(), Value::from(Scalar(c.eta))),
+            ("truth".to_string(), Value::Record(Truth::record(c.truth.as_ref()))),
         ]))
     }
 }
@@ -499,6 +567,36 @@ mod tests {
             assert!(((l[0] * l[0] + l[1] * l[1] + l[2] * l[2]).sqrt() - 1.0).abs() < 1e-12);
             let expected_eta = if dir.file_name().unwrap().to_str().unwrap().starts_with("dipole") { 1.3 } else { 1.0 };
             assert_eq!(c.eta, expected_eta);
+            // Every shared capture says what it was made of.
+            let truth = c.truth.unwrap_or_else(|| panic!("{}: no truth", dir.display()));
+            assert!(truth.sigma_s_prime_per_mm.iter().all(|&s| s > 0.0), "{truth:?}");
+        }
+    }
+
+    #[test]
+    fn the_true_material_is_an_output_when_case_json_gives_it() {
+        let p = Path::new("x/case.json");
+        let base =
+            r#""light_direction_towards_light": [0, 0, 1], "light_irradiance": 1, "mm_per_pixel": 0.1, "eta": 1.3"#;
+        assert_eq!(parse_case(p, &format!("{{{base}}}")).unwrap().truth, None);
+        assert_eq!(Truth::record(None).0, serde_json::json!({ "known": false }));
+        let with = format!(
+            r#"{{{base}, "material": "marble", "sigma_s_prime_per_mm": [2.0, 3.0, 4.0], "sigma_a_per_mm": [0.0, 1.0, 4.0]}}"#
+        );
+        let truth = parse_case(p, &with).unwrap().truth.unwrap();
+        let record = Truth::record(Some(&truth)).0;
+        assert_eq!(record["known"], true);
+        assert_eq!(record["material"], "marble");
+        assert_eq!(record["reduced_extinction_per_mm"], serde_json::json!([2.0, 4.0, 8.0]));
+        assert_eq!(record["reduced_albedo"], serde_json::json!([1.0, 0.75, 0.5]));
+        for (text, says) in [
+            (format!(r#"{{{base}, "sigma_a_per_mm": [0, 0, 0]}}"#), "give both"),
+            (format!(r#"{{{base}, "sigma_s_prime_per_mm": [1, 0, 1], "sigma_a_per_mm": [0, 0, 0]}}"#), "positive"),
+            (format!(r#"{{{base}, "sigma_s_prime_per_mm": [1, 1, 1], "sigma_a_per_mm": [0, -1, 0]}}"#), "non-negative"),
+            (format!(r#"{{{base}, "sigma_s_prime_per_mm": [1, 1], "sigma_a_per_mm": [0, 0, 0]}}"#), "three"),
+        ] {
+            let err = parse_case(p, &text).unwrap_err().message;
+            assert!(err.contains("case.json") && err.contains(says), "{text}: {err}");
         }
     }
 }

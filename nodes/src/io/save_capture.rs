@@ -241,7 +241,12 @@ mod tests {
                 intensity: [1.0, 0.5, 2.0],
             }],
         };
-        let info = Record(json!({"material": "apple", "sigma_s_prime_per_mm": [2.29, 2.39, 1.97], "eta": 9.0}));
+        let info = Record(json!({
+            "material": "apple",
+            "sigma_s_prime_per_mm": [2.29, 2.39, 1.97],
+            "sigma_a_per_mm": [0.003, 0.0034, 0.046],
+            "eta": 9.0
+        }));
         let files = save(
             vec![
                 ("image", Value::from(image.clone())),
@@ -274,6 +279,7 @@ mod tests {
         assert_eq!(c.surface, surface);
         assert_eq!(c.lights, lights);
         assert_eq!(c.eta, 1.3);
+        assert_eq!(c.truth.as_ref().map(|t| t.sigma_a_per_mm), Some([0.003, 0.0034, 0.046]));
         let case: Json = serde_json::from_slice(&std::fs::read(dir.join("case.json")).unwrap()).unwrap();
         assert_eq!(case["material"], "apple");
         assert_eq!(case["sigma_s_prime_per_mm"], json!([2.29, 2.39, 1.97]));
@@ -284,12 +290,19 @@ mod tests {
     fn groundtruth_capture_round_trips() {
         let Some(src) = groundtruth("dipole-potato-sphere-key") else { return };
         let c = read_capture(&src).unwrap();
+        let truth = c.truth.as_ref().expect("the shared captures say what they are made of");
+        let info = json!({
+            "material": truth.material,
+            "sigma_s_prime_per_mm": truth.sigma_s_prime_per_mm,
+            "sigma_a_per_mm": truth.sigma_a_per_mm,
+        });
         let files = save(
             vec![
                 ("image", Value::from(c.image.clone())),
                 ("surface", Value::from(c.surface.clone())),
                 ("lights", Value::from(c.lights.clone())),
                 ("eta", Value::from(Scalar(c.eta))),
+                ("info", Value::Record(Record(info))),
             ],
             "capture",
         )
