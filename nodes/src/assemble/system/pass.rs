@@ -1,0 +1,432 @@
+//! The pass over all pairs that forms the rows of an assembly, and with a projection the
+//! per-receiver fine histograms it reads.
+//!
+//! Row i of channel c is a_ih = Ft_i/pi * sum_j (K_j B_h(r_ij) + Kb_j B_h(rb_ij)) (Eq. 7).
+//! How the pair sum is formed depends on the basis:
+//! - piecewise constant and piecewise linear: a histogram of K and K r over bins that
+//!   refine the basis cells and, with projection, fine log-spaced distance bins
+//!   ([`MomentScatter`]). Rows follow exactly: a bin lies in one cell, where an indicator is
+//!   constant and a hat function linear in r, so sum K B_h = alpha S0 + beta S1;
+//! - gaussian, Hermite and Legendre: every function evaluated at every pair, sources in
+//!   SIMD lanes ([`LaneBasis`]), plus the histogram when a projection is wanted.
+//!
+//! The histogram adds the weights of the channels of a [`WeightBasis`] (one for a single
+//! light) in f32 and expands them to RGB per bin in f64. It visits the lit front and back
+//! points only ([`LitPoints`]); the other pairs add zero.
+
+use bssrdf_api::{Basis, BasisKind, KernelProjection, Surface};
+use rayon::prelude::*;
+
+use super::projection::{finish_projection, project_block, projected_channels, scale_single_channel, ProjAcc};
+use super::LaneBasis;
+use crate::pairs::{
+    dispatch, sweep, BinInfo, Binner, Chunk, Consumer, Kernel, LitPoints, MomentScatter, Receivers, Sources,
+    WeightBasis, LANES,
+};
+
+/// Fine projection bins: quantum 0 is r < pixel_size / 4 (u < 2^-4 px^2), then 2^4 slices
+/// per octave of u, a distance ratio of 1.016 to 1.031 per bin (2^(1/32) = 1.022 on average).
+pub const PROJECTION_MIN_EXP: i32 = -4;
+pub const PROJECTION_BITS: u32 = 4;
+
+/// Receivers per block of the parallel loop and of the projection's matrix product.
+const BLOCK: usize = 16;
+
+/// Receiver segments whose projection partial sums are added in a fixed order: enough for
+/// load balance on many cores, few enough that their accumulators stay cheap.
+const SEGMENTS: usize = 32;
+
+/// How the pairs of one receiver are reduced.
+#[derive(Clone, Copy)]
+enum Plan {
+    /// Rows from the moment histogram: piecewise constant and piecewise linear.
+    Moments,
+    /// Per-pair evaluation, with the moment histogram if projecting.
+    Lanes,
+}
+
+/// The cells of a basis in pixel units as a [`Binner`] coarse grid (scale, cap, cut):
+/// piecewise-constant bins, piecewise-linear cells with a cut at R, or one cut at R.
+pub(crate) fn basis_grid(basis: &Basis, ps: f64) -> (f64, usize, f64) {
+    let m = basis.count;
+    let r_px = basis.radius / ps;
+    match basis.kind {
+        BasisKind::PiecewiseConstant => (m as f64 / r_px, m, f64::INFINITY),
+        BasisKind::PiecewiseLinear if m == 1 => (0.0, 0, r_px * r_px),
+        BasisKind::PiecewiseLinear => ((m - 1) as f64 / r_px, m - 1, r_px * r_px),
+        _ => (0.0, 0, r_px * r_px),
+    }
+}
+
+/// The binner of the moment histogram for a basis (pixel units), fine or not.
+pub(crate) fn moment_binner(basis: &Basis, ps: f64, fine: bool, max_u: f64) -> Binner {
+    let (scale, cap, cut) = match basis.kind {
+        BasisKind::PiecewiseConstant | BasisKind::PiecewiseLinear => basis_grid(basis, ps),
+        // Smooth bases do not need their support edge in the histogram: rows are evaluated
+        // per pair.
+        _ => (0.0, 0, f64::INFINITY),
+    };
+    if fine {
+        Binner::fine(PROJECTION_MIN_EXP, PROJECTION_BITS, max_u, scale, cap, cut)
+    } else {
+        Binner::coarse(scale, cap, cut)
+    }
+}
+
+/// The f32 histogram of [`MomentScatter`] and its copies summed in f64: per bin and weight
+/// basis channel p, S0 = sum K_p at `sums[bin * S + 2 p]` and S1 = sum K_p r (r in pixels)
+/// next to it. Everything per RGB channel is formed from these with the basis's `coef`.
+struct Histogram {
+    hist: Vec<f32>,
+    sums: Vec<f64>,
+    /// Rows in weight basis channels, `[p][h]`, before they are expanded to RGB.
+    basis_rows: Vec<f64>,
+}
+
+/// Scratch of one worker, reused across blocks.
+struct Worker {
+    histogram: Histogram,
+    vals: Vec<[f64; LANES]>,
+    acc: Vec<[[f64; LANES]; 3]>,
+    /// Ft/pi S0 and Ft/pi S1 (surface unit) of the block's receivers: `[b][c][k]`.
+    s0: Vec<f64>,
+    s1: Vec<f64>,
+    proj: Option<ProjAcc>,
+}
+
+/// Everything the per-block kernel needs, shared by all workers.
+struct Setup<'a, E: LaneBasis> {
+    plan: Plan,
+    basis: Basis,
+    ps: f64,
+    src: &'a Sources,
+    weights: &'a WeightBasis,
+    /// The lit points of `src`: the pairs the histogram visits.
+    points: &'a LitPoints,
+    rec: &'a Receivers,
+    binner: Binner,
+    info: Vec<Option<BinInfo>>,
+    /// Per bin, the basis cell its pairs fall in ([`BinInfo::coarse`]), or [`NO_CELL`] for
+    /// bins no pair reaches and pairs beyond the basis: the only part of `info` the rows use.
+    cells: Vec<u32>,
+    projection: bool,
+    lanes: &'a E,
+}
+
+/// Sum over pairs of K B_h for all h, per channel, evaluated per pair.
+struct LaneRows<'a, E: LaneBasis> {
+    lanes: &'a E,
+    src: &'a Sources,
+    ps: f64,
+    radius: f64,
+    vals: &'a mut [[f64; LANES]],
+    acc: &'a mut [[[f64; LANES]; 3]],
+}
+
+impl<E: LaneBasis> Consumer for LaneRows<'_, E> {
+    #[inline(always)]
+    fn chunk(&mut self, c: &Chunk) {
+        for (u, k_soa) in [(c.uf, &self.src.kf_soa), (c.ub, &self.src.kb_soa)] {
+            let mut r = [0f64; LANES];
+            let mut inside = [0f64; LANES];
+            for l in 0..LANES {
+                let d = u[l].sqrt() as f64 * self.ps;
+                inside[l] = if d <= self.radius { 1.0 } else { 0.0 };
+                r[l] = d.min(self.radius);
+            }
+            let mut k = [[0f64; LANES]; 3];
+            for ch in 0..3 {
+                let src: &[f64; LANES] = k_soa[ch][c.j0..c.j0 + LANES].try_into().expect("full chunk");
+                for l in 0..LANES {
+                    k[ch][l] = src[l] * inside[l];
+                }
+            }
+            self.lanes.eval(&r, self.vals);
+            for (v, a) in self.vals.iter().zip(self.acc.iter_mut()) {
+                // Keeps the compiler from vectorising across basis functions (with gathers)
+                // instead of across the sixteen lanes.
+                let v: [f64; LANES] = *std::hint::black_box(v);
+                for ch in 0..3 {
+                    for l in 0..LANES {
+                        a[ch][l] += k[ch][l] * v[l];
+                    }
+                }
+            }
+        }
+    }
+}
+
+struct BlockJob<'a, 'b, E: LaneBasis, const R: usize, const S: usize> {
+    setup: &'a Setup<'a, E>,
+    worker: &'b mut Worker,
+    /// Receivers first..first + rows.len() / (3 m); rows laid out `[i][c][h]`.
+    first: usize,
+    rows: &'b mut [f64],
+}
+
+impl Histogram {
+    /// Sweep receiver (rx, ry, rz) through the moment histogram and leave the per-bin sums
+    /// in `sums` (and the histogram zeroed).
+    #[inline(always)]
+    fn sweep<const R: usize, const S: usize>(&mut self, binner: Binner, points: &LitPoints, at: (f32, f32, f32)) {
+        let mut scatter = MomentScatter::<R, S>::new(binner, &mut self.hist);
+        scatter.sweep(points, at.0, at.1, at.2);
+        scatter.take_sums(&mut self.sums);
+    }
+}
+
+impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E, R, S> {
+    #[inline(always)]
+    fn run(&mut self) {
+        let s = self.setup;
+        let m = s.basis.count;
+        let bins = s.binner.bins();
+        let count = self.rows.len() / (3 * m);
+        for b in 0..count {
+            let i = self.first + b;
+            let (rx, ry, rz) = (s.rec.x[i], s.rec.y[i], s.rec.z[i]);
+            let ft = s.rec.ft_over_pi[i];
+            let w = &mut *self.worker;
+            let this = &mut self.rows[b * 3 * m..(b + 1) * 3 * m];
+            let at = (rx, ry, rz);
+            match s.plan {
+                Plan::Moments => {
+                    w.histogram.sweep::<R, S>(s.binner, s.points, at);
+                    let h = &mut w.histogram;
+                    hist_rows::<R, S>(&s.basis, s.ps, &s.cells, &h.sums, &mut h.basis_rows);
+                    for c in 0..3 {
+                        for (cell, out) in this[c * m..(c + 1) * m].iter_mut().enumerate() {
+                            *out = (0..R).map(|p| s.weights.coef[c][p] * h.basis_rows[p * m + cell]).sum();
+                        }
+                    }
+                }
+                Plan::Lanes => {
+                    w.acc.iter_mut().for_each(|a| *a = [[0.0; LANES]; 3]);
+                    let mut lr = LaneRows {
+                        lanes: s.lanes,
+                        src: s.src,
+                        ps: s.ps,
+                        radius: s.basis.radius,
+                        vals: &mut w.vals,
+                        acc: &mut w.acc,
+                    };
+                    sweep(s.src, rx, ry, rz, &mut lr);
+                    // The histogram's own pass over the lit points repeats the distances, a
+                    // small cost beside evaluating m functions per pair above.
+                    if s.projection {
+                        w.histogram.sweep::<R, S>(s.binner, s.points, at);
+                    }
+                    for (h, a) in w.acc.iter().enumerate() {
+                        for c in 0..3 {
+                            this[c * m + h] = a[c].iter().sum();
+                        }
+                    }
+                }
+            }
+            this.iter_mut().for_each(|v| *v *= ft);
+            if s.projection {
+                let w = &mut *self.worker;
+                let s0 = &mut w.s0[b * 3 * bins..(b + 1) * 3 * bins];
+                let s1 = &mut w.s1[b * 3 * bins..(b + 1) * 3 * bins];
+                let sums = &w.histogram.sums;
+                // Only the channels whose projection is formed (see `projected_channels`).
+                for &c in projected_channels(s.weights) {
+                    let coef = s.weights.coef[c];
+                    let (s0, s1) = (&mut s0[c * bins..][..bins], &mut s1[c * bins..][..bins]);
+                    for (k, slot) in sums.chunks_exact(S).enumerate().take(bins) {
+                        let (mut k0, mut k1) = (0.0, 0.0);
+                        for p in 0..R {
+                            k0 += coef[p] * slot[2 * p];
+                            k1 += coef[p] * slot[2 * p + 1];
+                        }
+                        s0[k] = ft * k0;
+                        s1[k] = ft * s.ps * k1;
+                    }
+                }
+            }
+        }
+        let w = &mut *self.worker;
+        if let Some(proj) = w.proj.as_mut() {
+            project_block(proj, &w.s0, &w.s1, self.rows, count, m, bins);
+        }
+    }
+}
+
+/// The cell of a bin that no pair reaches or whose pairs lie beyond the basis.
+const NO_CELL: u32 = u32::MAX;
+
+/// Rows in weight basis channels (`out[p * m + h]`) from the per-bin sums: sum K_p B_h over
+/// the pairs of each bin, exactly. Inlined into the dispatched kernel, so it is compiled for
+/// its vector instructions.
+#[inline(always)]
+fn hist_rows<const R: usize, const S: usize>(basis: &Basis, ps: f64, cells: &[u32], sums: &[f64], out: &mut [f64]) {
+    let m = basis.count;
+    out.fill(0.0);
+    let bins = sums.chunks_exact(S).zip(cells).filter(|(_, &cell)| cell != NO_CELL);
+    match basis.kind {
+        BasisKind::PiecewiseConstant => {
+            for (slot, &cell) in bins {
+                for p in 0..R {
+                    out[p * m + cell as usize] += slot[2 * p];
+                }
+            }
+        }
+        BasisKind::PiecewiseLinear => {
+            let r_px = basis.radius / ps;
+            // On cell h, t = r / step and B_h = h + 1 - t, B_{h+1} = t - h.
+            let inv_step = if m > 1 { (m - 1) as f64 / r_px } else { 0.0 };
+            for (slot, &cell) in bins {
+                let cell = cell as usize;
+                for p in 0..R {
+                    let (s0, s1) = (slot[2 * p], slot[2 * p + 1]);
+                    let row = &mut out[p * m..(p + 1) * m];
+                    if m == 1 {
+                        row[0] += s0 - s1 / r_px;
+                        continue;
+                    }
+                    let h = cell as f64;
+                    row[cell] += (h + 1.0) * s0 - s1 * inv_step;
+                    if cell + 1 < m {
+                        row[cell + 1] += s1 * inv_step - h * s0;
+                    }
+                }
+            }
+        }
+        _ => unreachable!("smooth bases are evaluated per pair"),
+    }
+}
+
+/// Per bin, its basis cell or [`NO_CELL`] (see [`Setup::cells`]).
+fn bin_cells(info: &[Option<BinInfo>], m: usize) -> Vec<u32> {
+    info.iter().map(|bi| bi.filter(|bi| bi.coarse < m).map_or(NO_CELL, |bi| bi.coarse as u32)).collect()
+}
+
+/// The output of an assembly before it becomes a [`LinearSystem`].
+///
+/// [`LinearSystem`]: bssrdf_api::LinearSystem
+pub(crate) struct Assembled {
+    /// Rows `[i][c][h]`.
+    pub rows: Vec<f64>,
+    pub projection: Option<[KernelProjection; 3]>,
+}
+
+/// Assemble rows (and the projection) for `basis` over `receivers`.
+pub(crate) fn assemble<E: LaneBasis>(
+    surface: &Surface,
+    src: &Sources,
+    rec: &Receivers,
+    basis: Basis,
+    projection: bool,
+    lanes: &E,
+) -> Assembled {
+    let plan = match basis.kind {
+        BasisKind::PiecewiseConstant | BasisKind::PiecewiseLinear => Plan::Moments,
+        _ => Plan::Lanes,
+    };
+    let max_u = src.max_distance_px().powi(2);
+    let ps = surface.pixel_size;
+    let binner = moment_binner(&basis, ps, projection, max_u);
+    let info = binner.bin_info();
+    let cells = bin_cells(&info, basis.count);
+    let weights = WeightBasis::new(src);
+    let points = LitPoints::new(src, &weights);
+    let setup =
+        Setup { plan, basis, ps, src, weights: &weights, points: &points, rec, binner, info, cells, projection, lanes };
+    match weights.rank() {
+        0 | 1 => assemble_with::<E, 1, 2>(&setup),
+        2 => assemble_with::<E, 2, 4>(&setup),
+        _ => assemble_with::<E, 3, 8>(&setup),
+    }
+}
+
+/// [`assemble`] for a weight basis of R channels, histogram slots of S floats.
+fn assemble_with<E: LaneBasis, const R: usize, const S: usize>(setup: &Setup<E>) -> Assembled {
+    let (m, bins, n) = (setup.basis.count, setup.binner.bins(), setup.rec.len());
+    let (plan, projection) = (setup.plan, setup.projection);
+    let histogram = matches!(plan, Plan::Moments) || projection;
+    let mut rows = vec![0.0; n * 3 * m];
+    let new_worker = || Worker {
+        histogram: Histogram {
+            hist: if histogram { vec![0.0; MomentScatter::<R, S>::len(bins)] } else { vec![] },
+            sums: vec![],
+            basis_rows: vec![0.0; R * m],
+        },
+        vals: if matches!(plan, Plan::Lanes) { vec![[0.0; LANES]; m] } else { vec![] },
+        acc: if matches!(plan, Plan::Lanes) { vec![[[0.0; LANES]; 3]; m] } else { vec![] },
+        s0: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
+        s1: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
+        proj: projection.then(|| ProjAcc::new(m, bins, projected_channels(setup.weights))),
+    };
+    // The projection sums over all receivers; partial sums over a fixed partition, added in
+    // order, make it bit-for-bit the same whatever the thread count or scheduling.
+    let row_len = BLOCK * 3 * m;
+    let blocks = n.div_ceil(BLOCK).max(1);
+    let blocks_per_segment = blocks.div_ceil(SEGMENTS);
+    let partials: Vec<Option<ProjAcc>> = rows
+        .par_chunks_mut(blocks_per_segment * row_len)
+        .enumerate()
+        .map(|(segment, out)| {
+            let mut worker = new_worker();
+            for (b, out) in out.chunks_mut(row_len).enumerate() {
+                let first = (segment * blocks_per_segment + b) * BLOCK;
+                let mut job = BlockJob::<E, R, S> { setup, worker: &mut worker, first, rows: out };
+                dispatch(&mut job);
+            }
+            worker.proj
+        })
+        .collect();
+    let mut acc = partials.into_iter().flatten().reduce(ProjAcc::add);
+    if let Some(acc) = acc.as_mut() {
+        scale_single_channel(acc, setup.weights, m, bins);
+    }
+    let projection = acc.map(|acc| finish_projection(&acc, &setup.info, m, bins, setup.ps));
+    Assembled { rows, projection }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::assemble::system::tests::small_problem;
+    use crate::assemble::system::NoLanes;
+
+    #[test]
+    fn projection_bins_refine_the_basis_cells() {
+        let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 20, radius: 7.3 };
+        let b = moment_binner(&basis, 0.14, true, 400.0f64.powi(2));
+        let info = b.bin_info();
+        for bi in info.iter().flatten() {
+            // Every fine bin lies inside one cell [h R/m, (h+1) R/m).
+            let (lo, hi) = (bi.r_lo * 0.14, bi.r_hi * 0.14);
+            let cell = 7.3 / 20.0;
+            if bi.coarse < 20 {
+                assert!(
+                    lo >= bi.coarse as f64 * cell * (1.0 - 1e-6) && hi <= (bi.coarse + 1) as f64 * cell * (1.0 + 1e-6)
+                );
+            } else {
+                assert!(lo >= 7.3 * (1.0 - 1e-6));
+            }
+            // Bins are narrow: at most 3.1% of their distance wide beyond r0.
+            if bi.quantum > 0 && hi.is_finite() {
+                assert!(hi / lo < 1.032, "{bi:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_projection_is_bit_for_bit_the_same_on_any_thread_count() {
+        let (s, irr, receivers) = small_problem(48);
+        let src = Sources::new(&s, &irr);
+        let rec = Receivers::new(&s, &irr, receivers);
+        let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 12, radius: 30.0 * s.pixel_size };
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let out = pool.install(|| assemble(&s, &src, &rec, basis, true, &NoLanes));
+            let p = out.projection.expect("projection requested");
+            (out.rows, p.map(|k| (k.weight.data, k.centroid.data)))
+        };
+        let one = on(1);
+        for threads in [2, 3, 7] {
+            assert!(one == on(threads), "{threads} threads changed the sums");
+        }
+    }
+}
