@@ -11,17 +11,22 @@
 //!
 //! Shared code, not a node: [`sphere_radiosity`], the forward model on an analytic sphere
 //! under distant lights, exactly, as a Legendre series (Funk-Hecke), for the report's renders.
+//!
+//! Parts of [`render`] in their own files: [`table`] (the profile tabulated per bin) and
+//! [`far_field`] (the tile pyramid that summarises distant sources).
 
 use bssrdf_api::Registry;
 
 pub mod analytic_surface;
 pub mod composite;
 pub mod dipole_profile;
+mod far_field;
 pub mod known_light;
 pub mod merge_lights;
 #[allow(clippy::module_inception)]
 pub mod render;
 pub mod sphere_radiosity;
+mod table;
 
 pub fn register(registry: &mut Registry) {
     registry.register(render::Render);
