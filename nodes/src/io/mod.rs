@@ -21,6 +21,7 @@ pub mod load_image;
 pub mod load_matte;
 pub mod load_normals;
 pub mod load_profile;
+mod report;
 pub mod save_capture;
 pub mod save_image;
 pub mod save_json;
