@@ -46,6 +46,8 @@ pub enum Shape {
     Steps(Vec<(f64, f64, f64)>),
     /// Filled circles at (x, y).
     Markers(Vec<(f64, f64)>),
+    /// A dashed polyline: a reference curve (the true profile) under the estimate.
+    Dashed(Vec<(f64, f64)>),
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -69,13 +71,13 @@ pub struct Plot {
 impl Shape {
     fn ys(&self) -> Vec<f64> {
         match self {
-            Shape::Line(p) | Shape::Markers(p) => p.iter().map(|p| p.1).collect(),
+            Shape::Line(p) | Shape::Markers(p) | Shape::Dashed(p) => p.iter().map(|p| p.1).collect(),
             Shape::Steps(s) => s.iter().map(|s| s.2).collect(),
         }
     }
     fn xs(&self) -> Vec<f64> {
         match self {
-            Shape::Line(p) | Shape::Markers(p) => p.iter().map(|p| p.0).collect(),
+            Shape::Line(p) | Shape::Markers(p) | Shape::Dashed(p) => p.iter().map(|p| p.0).collect(),
             Shape::Steps(s) => s.iter().flat_map(|s| [s.0, s.1]).collect(),
         }
     }
@@ -226,6 +228,13 @@ where
                         .map(|run| PathElement::new(run, color.stroke_width(2))),
                 )
                 .map_err(text)?,
+            Shape::Dashed(points) => chart
+                .draw_series(
+                    drawable_runs(points, &y_bounds, plot.log_y)
+                        .into_iter()
+                        .map(|run| plotters::element::DashedPathElement::new(run, 6, 4, color.stroke_width(2))),
+                )
+                .map_err(text)?,
             Shape::Steps(steps) => chart
                 .draw_series(steps.iter().filter(|s| s.2.is_finite() && (!plot.log_y || s.2 >= y_bounds.start)).map(
                     |&(a, b, v)| {
@@ -245,7 +254,7 @@ where
                 )
                 .map_err(text)?,
         };
-        let is_line = matches!(series.shape, Shape::Line(_));
+        let is_line = matches!(series.shape, Shape::Line(_) | Shape::Dashed(_));
         annotation.label(&series.label).legend(move |(lx, ly)| {
             let style = if is_line { legend_color.stroke_width(2) } else { legend_color.mix(0.6).stroke_width(4) };
             PathElement::new(vec![(lx, ly), (lx + 20, ly)], style)
@@ -306,6 +315,19 @@ pub fn profile_plot(profile: &Profile, samples: &[(Vec<f64>, Vec<f64>)], log_y: 
         y_label: format!("Rd(r) [1/{unit}^2]"),
         log_y,
         series,
+    }
+}
+
+/// `plot` with one dashed reference curve per channel, in the channel's colour: the true
+/// profile a capture was made with, under the estimate.
+pub fn add_reference(plot: &mut Plot, label: &str, curves: &[(Vec<f64>, Vec<f64>)]) {
+    for (c, (r, rd)) in curves.iter().enumerate() {
+        let name = CHANNEL_NAMES.get(c).copied().unwrap_or("?");
+        plot.series.push(Series {
+            label: format!("{name}: {label}"),
+            color: CHANNEL_COLORS[c % 3],
+            shape: Shape::Dashed(r.iter().copied().zip(rd.iter().copied()).collect()),
+        });
     }
 }
 

@@ -187,7 +187,7 @@ fn two_lights_of_different_colours_are_recovered_as_well() {
 }
 
 #[test]
-fn path_traced_captures_give_the_reduced_albedo_within_two_percent() {
+fn path_traced_captures_give_the_reduced_albedo_within_two_percent_and_the_report_compares_it() {
     let Some(gt) = shared_groundtruth() else { return };
     let session = session();
     let tmp = tempfile::tempdir().unwrap();
@@ -219,6 +219,16 @@ fn path_traced_captures_give_the_reduced_albedo_within_two_percent() {
             if !case.starts_with("skimmilk") && ea > 0.02 {
                 failures.push(format!("{case} channel {c}: albedo error {:.2}%", ea * 100.0));
             }
+            // The record and the report carry the same comparison, signed.
+            let reported = est["error_percent"]["reduced_albedo"][c].as_f64().unwrap_or(f64::NAN);
+            if (reported - 100.0 * (a[c] - a_true[c]) / a_true[c]).abs() > 1e-9 {
+                failures.push(format!("{case} channel {c}: dipole.json says an albedo error of {reported} %"));
+            }
+        }
+        let report = String::from_utf8(std::fs::read(out.join("report.html")).unwrap()).unwrap();
+        let material = truth["material"].as_str().unwrap();
+        if !report.contains(&format!("Against the truth ({material})")) || !report.contains("dashed: the dipole") {
+            failures.push(format!("{case}: the report shows neither the true profile nor the errors"));
         }
     }
     assert!(failures.is_empty(), "{}", failures.join("\n"));

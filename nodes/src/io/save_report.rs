@@ -30,7 +30,7 @@ use serde_json::Value as Json;
 
 use super::report::{
     esc, geometry_section, input_section, irradiance_section, light_section, profile_section, record_html,
-    render_section, section, CSS, MAX_DISPLAY_SIDE,
+    render_section, section, true_dipoles, truth_html, CSS, MAX_DISPLAY_SIDE,
 };
 use crate::assemble::irradiance_maps::{check_eta, light_directions};
 use crate::pairs::check_surface;
@@ -206,8 +206,9 @@ impl<'a> Inputs<'a> {
 }
 
 /// This node's own code version; its key also carries the sphere renders' (see `version`).
-/// 4: the warnings box.
-const REPORT_VERSION: u32 = 5;
+/// 4: the warnings box. 6: the true profile and the fit's errors, when the dipole record
+/// compares them with the capture's material.
+const REPORT_VERSION: u32 = 6;
 
 /// The section ids and headings, in page order.
 const SECTIONS: [(&str, &str); 8] = [
@@ -263,7 +264,8 @@ fn report(inp: &Inputs, spec: &Spec, upstream: &[Warning], node_id: &str) -> Res
                 )
             });
         Ok(format!(
-            "<h3>Dipole fit</h3>\n{}<h3>Exports</h3>\n{width}{}",
+            "{}<h3>Dipole fit</h3>\n{}<h3>Exports</h3>\n{width}{}",
+            truth_html(inp.dipole),
             record_html(inp.dipole, "dipole"),
             record_html(inp.exports, "exports")
         ))
@@ -272,7 +274,8 @@ fn report(inp: &Inputs, spec: &Spec, upstream: &[Warning], node_id: &str) -> Res
     // Sections run in parallel; only the profile's reports warnings, so their order is fixed.
     let own = std::sync::Mutex::new(Vec::new());
     let profile = || {
-        let (html, warnings) = profile_section(inp.profile)?;
+        let truth = true_dipoles(inp.dipole, inp.profile.unit);
+        let (html, warnings) = profile_section(inp.profile, truth.as_deref())?;
         own.lock().unwrap_or_else(|e| e.into_inner()).extend(warnings);
         Ok(html)
     };
@@ -541,6 +544,29 @@ mod tests {
         for (id, title) in SECTIONS {
             assert!(page.contains(&format!("<section id=\"{id}\">\n<h2>{}</h2>", esc(title))), "section {title}");
         }
+    }
+
+    #[test]
+    fn a_known_truth_is_drawn_and_tabulated_beside_the_fit() {
+        let with_truth = |dipole: serde_json::Value| {
+            let mut inputs = all_inputs();
+            inputs.retain(|(port, _)| *port != "dipole");
+            inputs.push(("dipole", Value::Record(Record(dipole))));
+            html(&fast(), inputs)
+        };
+        let page = with_truth(json!({
+            "reduced_albedo": [0.9991, 0.9985, 0.9975], "reduced_extinction_per_mm": [2.3, 2.7, 3.1],
+            "eta": 1.3, "distance_unit": "mm",
+            "truth": {"material": "marble", "reduced_albedo": [0.99904, 0.99844, 0.99764],
+                      "reduced_extinction_per_mm": [2.1921, 2.6241, 3.0071]},
+            "error_percent": {"reduced_albedo": [0.006, 0.006, -0.014], "reduced_extinction": [4.92, 2.89, 3.09]},
+        }));
+        assert!(page.contains("Against the truth (marble)"), "no truth table");
+        assert!(page.contains("0.99904") && page.contains("+4.92 %"), "truth values missing");
+        assert!(page.contains("dashed: the dipole of the capture"), "no true curve on the plots");
+        // Without a comparison in the record, neither appears.
+        let plain = with_truth(json!({"reduced_albedo": [0.9, 0.9, 0.9], "eta": 1.3}));
+        assert!(!plain.contains("Against the truth") && !plain.contains("dashed: the dipole"));
     }
 
     #[test]

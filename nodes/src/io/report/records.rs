@@ -3,6 +3,7 @@
 
 use std::fmt::Write as _;
 
+use bssrdf_api::{DipoleParams, DistanceUnit};
 use serde_json::Value as Json;
 
 use super::html::{esc, key_html, missing, num};
@@ -104,6 +105,66 @@ pub(in crate::io) fn record_html(record: Option<&Json>, port: &str) -> String {
         esc(port),
         esc(&pretty)
     )
+}
+
+/// The dipoles of the capture's true material, one per channel, from the dipole fit's record
+/// (its `truth`, at the fit's eta), when the profile's distances are in mm like the truth's.
+pub(in crate::io) fn true_dipoles(dipole: Option<&Json>, unit: DistanceUnit) -> Option<Vec<DipoleParams>> {
+    let record = dipole?;
+    if unit != DistanceUnit::Mm {
+        return None;
+    }
+    let numbers = |name: &str| -> Option<Vec<f64>> {
+        record["truth"][name].as_array()?.iter().map(Json::as_f64).collect::<Option<Vec<f64>>>()
+    };
+    let (albedo, extinction, eta) =
+        (numbers("reduced_albedo")?, numbers("reduced_extinction_per_mm")?, record["eta"].as_f64()?);
+    (albedo.len() == extinction.len()).then(|| {
+        albedo
+            .iter()
+            .zip(&extinction)
+            .map(|(a, t)| DipoleParams { sigma_s_prime: a * t, sigma_a: t - a * t, eta })
+            .collect()
+    })
+}
+
+/// The fit against the capture's true material, a table per coefficient and channel, when
+/// the record compares them (`error_percent`); else nothing.
+pub(in crate::io) fn truth_html(dipole: Option<&Json>) -> String {
+    let Some(record) = dipole.filter(|r| r["error_percent"].is_object()) else { return String::new() };
+    let unit = record["distance_unit"].as_str().unwrap_or("mm");
+    let material = record["truth"]["material"].as_str().map_or(String::new(), |m| format!(" ({})", esc(m)));
+    let mut out = format!(
+        "<h3>Against the truth{material}</h3>\n<table class=\"numbers\"><tr><th>coefficient</th><th>channel</th>\
+         <th>fit</th><th>truth</th><th>error</th></tr>\n"
+    );
+    // Albedos near 1 differ in the fourth digit, which `num` would round away.
+    let albedo = |x: f64| format!("{x:.5}");
+    let rows: [(&str, &str, String, &str, &dyn Fn(f64) -> String); 2] = [
+        ("reduced albedo", "reduced_albedo", "reduced_albedo".to_string(), "reduced_albedo", &albedo),
+        (
+            "reduced extinction [1/mm]",
+            "reduced_extinction",
+            format!("reduced_extinction_per_{unit}"),
+            "reduced_extinction_per_mm",
+            &num,
+        ),
+    ];
+    for (label, error_key, fit_key, truth_key, show) in rows {
+        let Some(errors) = record["error_percent"][error_key].as_array() else { continue };
+        for (c, error) in errors.iter().enumerate() {
+            let _ = writeln!(
+                out,
+                "<tr><td>{label}</td><td>{}</td><td>{}</td><td>{}</td><td>{} %</td></tr>",
+                ["R", "G", "B"].get(c).copied().unwrap_or("?"),
+                record[fit_key.as_str()][c].as_f64().map_or("—".into(), show),
+                record["truth"][truth_key][c].as_f64().map_or("—".into(), show),
+                error.as_f64().map_or("—".into(), |e| format!("{e:+.2}"))
+            );
+        }
+    }
+    out.push_str("</table>\n");
+    out
 }
 
 #[cfg(test)]

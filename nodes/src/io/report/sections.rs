@@ -3,7 +3,7 @@
 
 use std::fmt::Write as _;
 
-use bssrdf_api::{NodeError, Profile};
+use bssrdf_api::{DipoleParams, NodeError, Profile};
 
 use super::html::{esc, figure, missing, num, png_uri};
 use super::picture::{shared_scale, tinted, Picture};
@@ -141,14 +141,25 @@ const TABLE_ROWS: usize = 9;
 const PLOT_SAMPLES: usize = 256;
 
 /// The profile section, and the warnings of drawing its plots.
-pub(in crate::io) fn profile_section(profile: &Profile) -> Result<(String, Vec<String>), NodeError> {
+/// The profile's plots (with the true profile dashed, when `truth` gives one dipole per
+/// channel in the profile's unit), its representations and sample values.
+pub(in crate::io) fn profile_section(
+    profile: &Profile,
+    truth: Option<&[DipoleParams]>,
+) -> Result<(String, Vec<String>), NodeError> {
     let unit = profile.unit.as_str();
     let n = profile.channels.len();
     let samples: Vec<_> = (0..n).map(|c| sample_channel(profile, c, PLOT_SAMPLES)).collect();
+    let truth = truth.filter(|t| t.len() == n);
+    let true_curves: Option<Vec<(Vec<f64>, Vec<f64>)>> = truth
+        .map(|t| samples.iter().zip(t).map(|((r, _), d)| (r.clone(), r.iter().map(|&r| d.rd(r)).collect())).collect());
     let mut out = String::from("<div class=\"grid\">\n");
     let mut warnings = Vec::new();
     for (log, name) in [(false, "linear"), (true, "log")] {
-        let chart = plot::profile_plot(profile, &samples, log, &format!("Rd(r), {name} axis"));
+        let mut chart = plot::profile_plot(profile, &samples, log, &format!("Rd(r), {name} axis"));
+        if let Some(curves) = &true_curves {
+            plot::add_reference(&mut chart, "truth (dipole)", curves);
+        }
         let (png, warning) = plot::render_png(&chart, plot::WIDTH, plot::HEIGHT)?;
         warnings.extend(warning.map(|w| format!("report section Profile: {w}")));
         out.push_str(&figure(
@@ -156,7 +167,8 @@ pub(in crate::io) fn profile_section(profile: &Profile) -> Result<(String, Vec<S
             &format!("profile plot, {name} axis"),
             &format!(
                 "Rd(r) per channel, {name} axis: the solver's raw expansion (steps or markers) and the curve \
-                 used (smoothed, else dipole, else raw)"
+                 used (smoothed, else dipole, else raw){}",
+                if true_curves.is_some() { "; dashed: the dipole of the capture's true material" } else { "" }
             ),
             "wide",
         ));
