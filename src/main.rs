@@ -91,7 +91,7 @@ enum Command {
         swap_each: Vec<String>,
         #[command(flatten)]
         overrides: Overrides,
-        /// Only these columns, in this order (default: every field found).
+        /// Only these columns, in this order, in sweep.csv and sweep.md (default: every field in the CSV; status, time, cached nodes and the results that differ in the Markdown)
         #[arg(long, value_delimiter = ',', value_name = "COLUMN,...")]
         columns: Option<Vec<String>>,
         #[arg(long, value_name = "DIR")]

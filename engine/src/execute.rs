@@ -73,6 +73,9 @@ pub struct NodeReport {
     pub kind: String,
     pub status: Status,
     pub seconds: f64,
+    /// How long computing the node's result took, in this run (`ran`) or in the run that
+    /// made its cache entry (`cached`); 0 for a node that did not finish.
+    pub compute_seconds: f64,
     pub key: String,
     /// Why a `failed` node failed.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -206,6 +209,8 @@ struct Coordinator<'a> {
     wanted: Vec<bool>,
     values: Vec<Option<Arc<Shelf>>>,
     seconds: Vec<f64>,
+    /// What each keyed node's result cost to compute, from its run or its entry.
+    compute_seconds: Vec<f64>,
     events: Vec<Event>,
     errors: Vec<String>,
     failed: BTreeMap<usize, String>,
@@ -242,6 +247,7 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
         wanted: vec![false; n],
         values: vec![None; n],
         seconds: vec![0.0; n],
+        compute_seconds: vec![0.0; n],
         events: Vec::new(),
         errors: Vec::new(),
         failed: BTreeMap::new(),
@@ -328,6 +334,7 @@ impl<'a> Coordinator<'a> {
         let first = self.digests[i].is_none();
         self.digests[i] = Some(meta.digests);
         self.warnings[i] = Some(meta.warnings);
+        self.compute_seconds[i] = meta.seconds;
         if !first {
             return;
         }
@@ -473,7 +480,7 @@ impl<'a> Coordinator<'a> {
                     Some(_) => outputs.iter().map(|(port, v)| (port.clone(), value_digest(v))).collect(),
                     None => Digests::new(),
                 };
-                let meta = Meta { digests, warnings: own.clone() };
+                let meta = Meta { digests, warnings: own.clone(), seconds };
                 if let Some(store) = store {
                     if let Err(e) = store.put(&key, &outputs, &meta) {
                         let msg = format!("node {label}: could not write its cache entry: {e}");
@@ -573,6 +580,7 @@ impl<'a> Coordinator<'a> {
                     kind: plan.nodes[i].kind.kind().to_string(),
                     status: status(i),
                     seconds: self.seconds[i],
+                    compute_seconds: self.compute_seconds[i],
                     key: self.keys[i].map(|k| k.hex()).unwrap_or_default(),
                     error: self.failed.get(&i).cloned(),
                 })

@@ -4,15 +4,16 @@
 //! - `objects/ab/abcdef...`: one entry per key: an 8-byte magic naming the entry format,
 //!   the key itself (32 bytes: an entry copied or renamed under another key's name is
 //!   damage, not a hit); then two sections, each its length (u64 LE), its blake3 and its bytes: the [`Meta`]
-//!   (postcard): the digest of each output value by port **and the node's warnings**, which
-//!   are part of its result; the scheduler reads it alone, without the values, to key the
+//!   (postcard): the digest of each output value by port, **the node's warnings**, which
+//!   are part of its result, and the seconds its run took; the scheduler reads it alone, without the values, to key the
 //!   nodes downstream and to list the warnings. Then the payload: the output values.
 //! - `fingerprints/<graph hash>/<node id>.json`: what each node's key was made of at its
 //!   last run, so `explain` can say why a node is dirty.
 //!
 //! The entry format is versioned in the header, not in the key (a key names a computation,
-//! see [`crate::key`]): the magic is `BSSRDFC4` for the current format; `BSSRDFC1` entries
-//! (values only), `BSSRDFC2` ones (no digests) and `BSSRDFC3` ones (no key) are
+//! see [`crate::key`]): the magic is `BSSRDFC5` for the current format; `BSSRDFC1` entries
+//! (values only), `BSSRDFC2` ones (no digests), `BSSRDFC3` ones (no key) and `BSSRDFC4`
+//! ones (no run time) are
 //! [`EntryState::Outdated`]: a miss,
 //! recomputed under the same key, the new entry replacing the old. Any other header is
 //! damage.
@@ -37,9 +38,9 @@ use bssrdf_api::Value;
 use crate::key::{Fingerprint, Key};
 
 /// The magic of the current entry format.
-const MAGIC: &[u8; 8] = b"BSSRDFC4";
+const MAGIC: &[u8; 8] = b"BSSRDFC5";
 /// The magics of older entry formats, which this version does not read.
-const OLD_MAGICS: [&[u8; 8]; 3] = [b"BSSRDFC1", b"BSSRDFC2", b"BSSRDFC3"];
+const OLD_MAGICS: [&[u8; 8]; 4] = [b"BSSRDFC1", b"BSSRDFC2", b"BSSRDFC3", b"BSSRDFC4"];
 /// The magic and the key the entry belongs to.
 const HEADER: usize = 8 + 32;
 /// A section's length and checksum.
@@ -59,6 +60,9 @@ pub struct Meta {
     pub digests: Digests,
     /// The node's own warnings, in the order it reported them.
     pub warnings: Vec<String>,
+    /// How long the run that made the entry took, so that a cached result still says what
+    /// it cost (a sweep's timing table must not depend on what ran before it).
+    pub seconds: f64,
 }
 
 /// One node's cached result.

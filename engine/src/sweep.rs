@@ -1,6 +1,9 @@
 //! `bssrdf sweep`: run the cartesian product of parameter values and node kinds through one
 //! shared cache, and tabulate the scalar fields of each variant's JSON outputs, its status
-//! and the seconds each node took, as `sweep.csv` and `sweep.md`.
+//! and the seconds each node took, as `sweep.csv` (every field) and `sweep.md` (status,
+//! time, cached nodes and the results that differ between variants, unless `--columns`
+//! names others). Times are what each node cost to compute, stored with its cache entry, so
+//! they do not depend on what ran before; each finished variant prints one line on stderr.
 //!
 //! A node whose key is the same in several variants (everything upstream of the varied
 //! nodes) runs once: the first variant computes it, the others find it in the cache. Its
@@ -140,7 +143,11 @@ pub fn sweep(
     }
     let store = session.open_store(base, config)?;
     let mut rows = Vec::new();
-    for Variant { name: variant, request, values } in variants(base, axes)? {
+    let variants = variants(base, axes)?;
+    let total = variants.len();
+    let started = std::time::Instant::now();
+    for (done, Variant { name: variant, request, values }) in variants.into_iter().enumerate() {
+        let variant_started = std::time::Instant::now();
         let dir = out_dir.join(&variant);
         let mut fields = BTreeMap::new();
         let mut ran = 0;
@@ -164,11 +171,17 @@ pub fn sweep(
                         flatten(&format!("{}.{}", target.node, target.port), &r.0, &mut fields);
                     }
                 }
-                // Time of the nodes this variant ran; cached nodes cost what loading cost.
-                fields.insert("seconds".to_string(), format!("{:.4}", output.report.seconds));
+                // What each node cost to compute, whether it ran now or came from the cache,
+                // so a timing table does not depend on what ran before; `wall_seconds` is
+                // what this variant took here.
+                let compute: f64 = output.report.nodes.iter().map(|n| n.compute_seconds).sum();
+                fields.insert("seconds".to_string(), format!("{compute:.4}"));
+                fields.insert("wall_seconds".to_string(), format!("{:.4}", output.report.seconds));
                 for n in &output.report.nodes {
-                    fields.insert(format!("seconds.{}", n.id), format!("{:.4}", n.seconds));
+                    fields.insert(format!("seconds.{}", n.id), format!("{:.4}", n.compute_seconds));
                 }
+                let cached = output.report.ids_with(crate::execute::Status::Cached);
+                fields.insert("cached".to_string(), cached.len().to_string());
                 ran = output.report.ids_with(crate::execute::Status::Ran).len();
                 warnings = output.report.warnings.clone();
                 tracing::info!("variant {variant}: {ran} nodes ran");
@@ -187,11 +200,13 @@ pub fn sweep(
         }
         let mut seen = BTreeSet::new();
         warnings.retain(|w: &Warning| seen.insert((w.node.clone(), w.message.clone())));
+        progress_line(done + 1, total, &variant, &fields, variant_started.elapsed().as_secs_f64(), started);
         rows.push(SweepRow { variant, values, fields, ran, warnings });
     }
-    let columns: Vec<&String> = match columns {
-        Some(wanted) => wanted.iter().collect(),
-        None => rows.iter().flat_map(|r| r.fields.keys()).collect::<BTreeSet<_>>().into_iter().collect(),
+    let all: Vec<&String> = rows.iter().flat_map(|r| r.fields.keys()).collect::<BTreeSet<_>>().into_iter().collect();
+    let (columns, md_columns): (Vec<&String>, Vec<&String>) = match columns {
+        Some(wanted) => (wanted.iter().collect(), wanted.iter().collect()),
+        None => (all.clone(), headline_columns(&rows, &all)),
     };
     let mut csv = String::from("variant");
     for a in axes {
@@ -218,6 +233,7 @@ pub fn sweep(
     let path = out_dir.join("sweep.csv");
     write_atomic(&path, csv.as_bytes())
         .map_err(|e| SessionError::Io(format!("cannot write {}: {e}", path.display())))?;
+    let columns = md_columns;
     let header: Vec<&str> = axes.iter().map(|a| a.name.as_str()).chain(columns.iter().map(|c| c.as_str())).collect();
     let mut md = String::from("| variant |");
     for h in &header {
@@ -238,6 +254,50 @@ pub fn sweep(
     write_atomic(&path, md.as_bytes())
         .map_err(|e| SessionError::Io(format!("cannot write {}: {e}", path.display())))?;
     Ok(rows)
+}
+
+/// Most result columns `sweep.md` shows by default (`sweep.csv` has them all).
+const HEADLINE_COLUMNS: usize = 8;
+
+/// The columns of `sweep.md` without `--columns`: status, time and cached nodes, then the
+/// results that differ between variants (a result every variant shares says nothing about
+/// the comparison), per-node times and file metadata left to the CSV.
+fn headline_columns<'a>(rows: &[SweepRow], all: &[&'a String]) -> Vec<&'a String> {
+    let fixed = ["status", "error", "seconds", "cached"];
+    let mut out: Vec<&String> = fixed.iter().filter_map(|f| all.iter().find(|c| c.as_str() == *f).copied()).collect();
+    let varies = |c: &String| {
+        let mut values = rows.iter().map(|r| r.fields.get(c));
+        let first = values.next().flatten();
+        values.any(|v| v != first)
+    };
+    out.extend(
+        all.iter()
+            .filter(|c| !fixed.contains(&c.as_str()) && c.as_str() != "wall_seconds" && !c.starts_with("seconds."))
+            .filter(|c| rows.iter().all(|r| r.fields.get(c.as_str()).is_none_or(|v| v.parse::<f64>().is_ok())))
+            .filter(|c| varies(c))
+            .take(HEADLINE_COLUMNS)
+            .copied(),
+    );
+    out
+}
+
+/// One line per finished variant on stderr, for a terminal and a log alike: `[k/N] VARIANT:
+/// ok in S s`, or the first line of its error, with an estimate of the time left.
+fn progress_line(
+    done: usize,
+    total: usize,
+    variant: &str,
+    fields: &BTreeMap<String, String>,
+    seconds: f64,
+    started: std::time::Instant,
+) {
+    let outcome = match fields.get("error") {
+        Some(error) => format!("failed: {error}"),
+        None => format!("ok in {seconds:.1} s"),
+    };
+    let left = started.elapsed().as_secs_f64() / done as f64 * (total - done) as f64;
+    let eta = if done < total { format!(" (about {left:.0} s left)") } else { String::new() };
+    eprintln!("[{done}/{total}] {variant}: {outcome}{eta}");
 }
 
 /// Numbers with four significant digits for the Markdown table; other text as it is.

@@ -277,13 +277,24 @@ fn sweep_runs_shared_nodes_once_and_tabulates_json_outputs() {
     assert!(rows[1..].iter().all(|r| r.ran <= 4), "{:?}", rows.iter().map(|r| r.ran).collect::<Vec<_>>());
     let csv = String::from_utf8(read(&s.path("sweep/sweep.csv"))).unwrap();
     let lines: Vec<&str> = csv.lines().collect();
-    assert!(lines[0].starts_with("variant,sum.bias,big,big.value,seconds,"), "{csv}");
+    assert!(lines[0].starts_with("variant,sum.bias,big,big.value,cached,seconds,"), "{csv}");
     let header: Vec<&str> = lines[0].split(',').collect();
     let row: Vec<&str> =
         lines.iter().find(|l| l.starts_with("sum.bias-2__big-times_hundred,")).unwrap().split(',').collect();
     let field = |name: &str| row[header.iter().position(|h| *h == name).unwrap()];
     assert_eq!((field("big.value"), field("sum.value"), field("status")), ("700.0", "7.0", "ok"));
-    assert!(s.path("sweep/sweep.md").is_file());
+    // A node from the cache is timed by the run that computed it, the same in every row.
+    let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let a_times: BTreeSet<&str> = lines[1..].iter().map(|l| l.split(',').nth(column("seconds.a")).unwrap()).collect();
+    assert_eq!(a_times.len(), 1, "{csv}");
+    assert_ne!(field("cached"), "0", "{csv}");
+    // The Markdown table: status, time, cached nodes and the results that differ.
+    let md = String::from_utf8(read(&s.path("sweep/sweep.md"))).unwrap();
+    let md_header = md.lines().next().unwrap();
+    for column in ["status", "seconds", "cached", "big.value", "sum.value"] {
+        assert!(md_header.contains(&format!(" {column} |")), "{md_header}");
+    }
+    assert!(!md_header.contains("seconds.a") && !md_header.contains("wall_seconds"), "{md_header}");
     assert!(s.path("sweep/sum.bias-2__big-times_hundred/big.json").is_file());
 }
 
@@ -348,4 +359,19 @@ fn sweep_values_that_make_the_same_folder_name_are_refused_before_anything_runs(
             .to_string();
     assert!(err.contains("`save_sum.name=\"x y\"` and `save_sum.name=\"x_y\"` would both be written to the folder `save_sum.name-_x_y_`"), "{err}");
     assert!(!s.path("sweep").exists(), "a variant ran before the collision was refused");
+}
+
+#[test]
+fn a_cached_node_reports_what_computing_it_cost_in_the_run_that_did() {
+    let s = Scratch::with_graph(DIAMOND);
+    let session = s.session();
+    let first = session.run(&s.request(&[], &[]), &s.config("out")).unwrap();
+    let again = session.run(&s.request(&[], &[]), &s.config("out")).unwrap();
+    for (ran, cached) in first.report.nodes.iter().zip(&again.report.nodes) {
+        assert_eq!(ran.id, cached.id);
+        assert_eq!(format!("{:?}", cached.status), "Cached", "{}", cached.id);
+        assert!(ran.compute_seconds > 0.0 && ran.compute_seconds == ran.seconds, "{}", ran.id);
+        // Bit for bit the first run's figure, not the time loading took.
+        assert_eq!(cached.compute_seconds.to_bits(), ran.compute_seconds.to_bits(), "{}", cached.id);
+    }
 }

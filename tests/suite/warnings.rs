@@ -180,7 +180,7 @@ fn entries_of_the_older_format_are_misses_recomputed_and_replaced() {
     assert_eq!(log.ran().len(), 8, "every entry is outdated: {:?}", log.ran());
     assert!(log.corrupt().is_empty() && rerun.report.cache_warnings.is_empty(), "outdated is not damaged");
     assert_eq!(listed(&s, "out2"), one("doubt"));
-    assert!(entries(&s).iter().all(|p| read(p).starts_with(b"BSSRDFC4")), "the entries are replaced");
+    assert!(entries(&s).iter().all(|p| read(p).starts_with(b"BSSRDFC5")), "the entries are replaced");
     let again = session.run(&request, &s.config("out3")).unwrap();
     assert!(EventLog::of(&again.report).ran().is_empty());
     assert_eq!(listed(&s, "out3"), one("doubt"));
