@@ -132,33 +132,27 @@ pub(in crate::io) fn true_dipoles(dipole: Option<&Json>, unit: DistanceUnit) -> 
 /// the record compares them (`error_percent`); else nothing.
 pub(in crate::io) fn truth_html(dipole: Option<&Json>) -> String {
     let Some(record) = dipole.filter(|r| r["error_percent"].is_object()) else { return String::new() };
-    let unit = record["distance_unit"].as_str().unwrap_or("mm");
     let material = record["truth"]["material"].as_str().map_or(String::new(), |m| format!(" ({})", esc(m)));
     let mut out = format!(
         "<h3>Against the truth{material}</h3>\n<table class=\"numbers\"><tr><th>coefficient</th><th>channel</th>\
          <th>fit</th><th>truth</th><th>error</th></tr>\n"
     );
-    // Albedos near 1 differ in the fourth digit, which `num` would round away.
-    let albedo = |x: f64| format!("{x:.5}");
-    let rows: [(&str, &str, String, &str, &dyn Fn(f64) -> String); 2] = [
-        ("reduced albedo", "reduced_albedo", "reduced_albedo".to_string(), "reduced_albedo", &albedo),
-        (
-            "reduced extinction [1/mm]",
-            "reduced_extinction",
-            format!("reduced_extinction_per_{unit}"),
-            "reduced_extinction_per_mm",
-            &num,
-        ),
+    // Albedos near 1 differ in the fourth digit, which `num` would round away. The
+    // extinction is compared only for a profile in mm, so fit and truth share its key.
+    let albedo: fn(f64) -> String = |x| format!("{x:.5}");
+    let rows = [
+        ("reduced albedo", "reduced_albedo", "reduced_albedo", albedo),
+        ("reduced extinction [1/mm]", "reduced_extinction", "reduced_extinction_per_mm", num),
     ];
-    for (label, error_key, fit_key, truth_key, show) in rows {
+    for (label, error_key, key, show) in rows {
         let Some(errors) = record["error_percent"][error_key].as_array() else { continue };
         for (c, error) in errors.iter().enumerate() {
             let _ = writeln!(
                 out,
                 "<tr><td>{label}</td><td>{}</td><td>{}</td><td>{}</td><td>{} %</td></tr>",
                 ["R", "G", "B"].get(c).copied().unwrap_or("?"),
-                record[fit_key.as_str()][c].as_f64().map_or("—".into(), show),
-                record["truth"][truth_key][c].as_f64().map_or("—".into(), show),
+                record[key][c].as_f64().map_or("—".into(), show),
+                record["truth"][key][c].as_f64().map_or("—".into(), show),
                 error.as_f64().map_or("—".into(), |e| format!("{e:+.2}"))
             );
         }
