@@ -4,10 +4,12 @@
 //! - [`detect_lights`]: the number, directions and relative intensities of distant lights
 //!   from the contour and shading of one image (\[LMHRG10\], Section 4).
 //!
-//! [`kmeans`] is the seeded weighted k-means++ that light detection clusters the contour with.
+//! [`kmeans`] is the seeded weighted k-means++ that light detection clusters the contour with;
+//! the contour and shading fits of [`detect_lights`] are in `detect/`.
 
 use bssrdf_api::{NodeError, Params, Registry};
 
+mod detect;
 pub mod detect_lights;
 pub mod downscale;
 pub mod kmeans;
