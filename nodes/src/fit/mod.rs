@@ -9,6 +9,7 @@
 
 use bssrdf_api::Registry;
 
+mod anneal;
 pub mod anneal_hermite;
 pub mod dipole_fit;
 pub mod profile_error;
