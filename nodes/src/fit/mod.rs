@@ -6,11 +6,17 @@
 //! - [`profile_to_mm`]: a profile in object widths (or mm) expressed in mm, given its size.
 //! - [`dipole_fit`]: the validation fit of the classical dipole (Section 3, "Validation").
 //! - [`profile_error`]: the error measure of Table 1 against a reference profile.
+//!
+//! Parts of [`anneal_hermite`] and [`dipole_fit`] in modules of their own: [`anneal`] (the
+//! knots and Hermite basis, the discretised Eq. 10, the annealing and the check of a flat tail)
+//! and [`dipole`] (the residuals of both routes, the fast dipole, the grid search and
+//! Levenberg–Marquardt, the record's bound warnings and comparison with a known truth).
 
 use bssrdf_api::Registry;
 
 mod anneal;
 pub mod anneal_hermite;
+mod dipole;
 pub mod dipole_fit;
 pub mod profile_error;
 pub mod profile_to_mm;
