@@ -11,6 +11,8 @@ use bssrdf_api::Registry;
 
 pub mod export_material;
 mod formats;
+#[cfg(test)]
+mod readers;
 
 pub fn register(registry: &mut Registry) {
     registry.register(export_material::ExportMaterial);
