@@ -213,6 +213,7 @@ fn run(command: Command) -> Result<ExitCode> {
             let request = session.request(&graph, &overrides.sets, &overrides.swaps);
             let rows = bssrdf::sweep::sweep(&session, &request, &axes, &config(&cache, None), &out, columns.as_deref())
                 .map_err(report)?;
+            let plotted = write_sweep_plots(&out, &rows)?;
             for r in &rows {
                 for w in &r.warnings {
                     eprintln!("warning: {w} (variant {})", r.variant);
@@ -228,10 +229,11 @@ fn run(command: Command) -> Result<ExitCode> {
                 );
             }
             eprintln!(
-                "{} variants ({} failed); tables in {} and sweep.md",
+                "{} variants ({} failed); tables in {} and sweep.md{}",
                 rows.len(),
                 failed.len(),
-                out.join("sweep.csv").display()
+                out.join("sweep.csv").display(),
+                if plotted { "; the profiles in sweep.png and sweep-log.png" } else { "" }
             );
             // Some variants failing is a result; none succeeding is a failed sweep.
             if !rows.is_empty() && failed.len() == rows.len() {
@@ -331,4 +333,24 @@ fn human(bytes: u64) -> String {
         1_048_576..1_073_741_824 => format!("{:.1} MiB", b / 1_048_576.0),
         _ => format!("{:.2} GiB", b / 1_073_741_824.0),
     }
+}
+
+/// `sweep.png` and `sweep-log.png` in `out`: the profiles of the variants that saved a
+/// `profile.json`, overlaid; false, and nothing written, when none did.
+fn write_sweep_plots(out: &std::path::Path, rows: &[bssrdf::sweep::SweepRow]) -> anyhow::Result<bool> {
+    let profiles: Vec<(String, serde_json::Value)> = rows
+        .iter()
+        .filter_map(|r| {
+            let bytes = std::fs::read(out.join(&r.variant).join("profile.json")).ok()?;
+            Some((r.variant.clone(), serde_json::from_slice(&bytes).ok()?))
+        })
+        .collect();
+    for (log, name) in [(false, "sweep.png"), (true, "sweep-log.png")] {
+        let Some(plot) = bssrdf_nodes::plot::sweep_plot(&profiles, log) else { return Ok(false) };
+        let (png, _) = bssrdf_nodes::plot::render_png(&plot, bssrdf_nodes::plot::WIDTH, bssrdf_nodes::plot::HEIGHT)
+            .map_err(|e| anyhow!("cannot draw {name}: {e}"))?;
+        let path = out.join(name);
+        std::fs::write(&path, png).map_err(|e| anyhow!("cannot write {}: {e}", path.display()))?;
+    }
+    Ok(true)
 }

@@ -331,6 +331,58 @@ pub fn add_reference(plot: &mut Plot, label: &str, curves: &[(Vec<f64>, Vec<f64>
     }
 }
 
+/// Distinct colours for the variants of a sweep, cycled.
+const VARIANT_COLORS: [[u8; 3]; 8] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [23, 190, 207],
+];
+
+/// A sweep's variants' profiles on one chart: per variant, the luminance (0.2126 R + 0.7152 G
+/// + 0.0722 B) of the curve its `profile.json` samples, so that the shapes of a dozen
+/// variants stay readable. `profiles` pairs a variant's name with its profile.json; a
+/// document without three sampled channels on one r grid is left out. `None` without any.
+pub fn sweep_plot(profiles: &[(String, serde_json::Value)], log_y: bool) -> Option<Plot> {
+    let numbers = |v: &serde_json::Value| -> Option<Vec<f64>> { v.as_array()?.iter().map(|x| x.as_f64()).collect() };
+    let curve = |doc: &serde_json::Value| -> Option<(String, Vec<(f64, f64)>)> {
+        let channels = doc["channels"].as_array().filter(|c| c.len() == 3)?;
+        let r = numbers(&channels[0]["r"])?;
+        let rd: Vec<Vec<f64>> = channels.iter().map(|c| numbers(&c["rd"])).collect::<Option<_>>()?;
+        if rd.iter().any(|v| v.len() != r.len()) || channels.iter().any(|c| numbers(&c["r"]).as_ref() != Some(&r)) {
+            return None;
+        }
+        let luminance = (0..r.len()).map(|i| (r[i], 0.2126 * rd[0][i] + 0.7152 * rd[1][i] + 0.0722 * rd[2][i]));
+        Some((doc["distance_unit"].as_str()?.to_string(), luminance.collect()))
+    };
+    let mut unit = None;
+    let mut series = vec![];
+    for (variant, doc) in profiles {
+        let Some((u, points)) = curve(doc) else { continue };
+        // One axis: a variant in other units than the first would mislead.
+        if *unit.get_or_insert_with(|| u.clone()) != u {
+            continue;
+        }
+        series.push(Series {
+            label: variant.clone(),
+            color: VARIANT_COLORS[series.len() % VARIANT_COLORS.len()],
+            shape: Shape::Line(points),
+        });
+    }
+    let unit = unit?;
+    Some(Plot {
+        title: format!("the variants' profiles (luminance), {} axis", if log_y { "log" } else { "linear" }),
+        x_label: format!("distance r [{unit}]"),
+        y_label: format!("Rd(r) [1/{unit}^2]"),
+        log_y,
+        series,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -321,3 +321,30 @@ fn cache_commands_find_the_cache_run_used_and_never_make_one() {
     assert!(!refused.status.success() && stderr(&refused).contains("there is no cache folder"), "{}", stderr(&refused));
     assert!(!missing.exists(), "cache stats made a cache folder");
 }
+
+#[test]
+fn a_sweep_prints_one_line_per_variant_and_overlays_their_profiles() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (out, cache) = (tmp.path().join("sweep"), tmp.path().join("c"));
+    let args = [
+        "sweep",
+        "graphs/controlled.ron",
+        "--vary",
+        "basis.count=8,12",
+        "--out",
+        out.to_str().unwrap(),
+        "--cache-dir",
+        cache.to_str().unwrap(),
+    ];
+    let run = bssrdf(&args, &repo());
+    let log = stderr(&run);
+    assert!(run.status.success(), "{log}");
+    // stderr is a pipe here: plain lines, one per finished variant, no colour codes.
+    assert!(log.contains("[1/2] basis.count-8: ok in ") && log.contains("[2/2] basis.count-12: ok in "), "{log}");
+    assert!(!log.contains('\x1b'), "{log}");
+    for plot in ["sweep.png", "sweep-log.png"] {
+        let png = image::open(out.join(plot)).unwrap_or_else(|e| panic!("{plot}: {e}")).to_rgb8();
+        // Not blank: the curves' colours are on the chart.
+        assert!(png.pixels().filter(|p| p.0 != [255, 255, 255]).count() > 1000, "{plot}");
+    }
+}
