@@ -343,8 +343,8 @@ const VARIANT_COLORS: [[u8; 3]; 8] = [
     [23, 190, 207],
 ];
 
-/// A sweep's variants' profiles on one chart: per variant, the luminance (0.2126 R + 0.7152 G
-/// + 0.0722 B) of the curve its `profile.json` samples, so that the shapes of a dozen
+/// A sweep's variants' profiles on one chart: per variant, the luminance of the curve its
+/// `profile.json` samples (0.2126 R, 0.7152 G and 0.0722 B), so that the shapes of a dozen
 /// variants stay readable. `profiles` pairs a variant's name with its profile.json; a
 /// document without three sampled channels on one r grid is left out. `None` without any.
 pub fn sweep_plot(profiles: &[(String, serde_json::Value)], log_y: bool) -> Option<Plot> {
