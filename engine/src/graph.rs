@@ -36,7 +36,9 @@ pub enum Origin {
 #[derive(Clone, Debug)]
 pub struct ParamDecl {
     pub value: ron::Value,
-    /// The text given on the command line, for string parameters that were not valid RON.
+    /// The text given on the command line (`--set`), which validation checks as typed
+    /// (`ParamType::check_text`: RON, or plain text for string-like parameters) and quotes
+    /// when it is wrong.
     pub raw: Option<String>,
     pub origin: Origin,
 }
@@ -173,8 +175,9 @@ impl GraphDoc {
         Ok(())
     }
 
-    /// Apply `--set NODE.PARAM=VALUE`. VALUE is RON; text that is not RON is kept as a
-    /// string for string-typed parameters (validation decides).
+    /// Apply `--set NODE.PARAM=VALUE`. VALUE is RON (`()` here when it is not); its text is
+    /// kept, and validation checks it against the parameter's type, taking text that is not
+    /// RON as a string for string-typed parameters.
     pub fn set(&mut self, spec: &str) -> Result<(), String> {
         let (target, text) = spec
             .split_once('=')

@@ -104,9 +104,10 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
         }
         for (name, decl) in &n.params {
             let pos = doc.pos(n.index, Some("params"), Some(name));
-            let where_ = match decl.origin {
-                Origin::File => String::new(),
-                Origin::CommandLine => " (from --set)".to_string(),
+            let where_ = match (&decl.origin, &decl.raw) {
+                (Origin::CommandLine, Some(raw)) => format!(" (from --set {}.{name}={raw})", n.id),
+                (Origin::CommandLine, None) => " (from --set)".to_string(),
+                (Origin::File, _) => String::new(),
             };
             let Some(spec) = specs.iter().find(|s| s.name == name) else {
                 let known = specs.iter().map(|s| s.name).collect::<Vec<_>>();
@@ -123,12 +124,10 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
                 ));
                 continue;
             };
-            let string_like =
-                matches!(spec.ty, ParamType::String | ParamType::Path | ParamType::Folder(_) | ParamType::Choice(_));
-            let checked = spec.ty.check(&decl.value).or_else(|e| match (&decl.raw, string_like) {
-                (Some(raw), true) => spec.ty.check(&ron::Value::String(raw.clone())),
-                _ => Err(e),
-            });
+            let checked = match &decl.raw {
+                Some(text) => spec.ty.check_text(text),
+                None => spec.ty.check(&decl.value),
+            };
             match checked {
                 Ok(mut value) => {
                     if let (ParamType::Path | ParamType::Folder(_), ron::Value::String(s)) = (&spec.ty, &value) {

@@ -88,9 +88,26 @@ fn check_reports_every_problem_with_file_line_and_column_and_fails() {
         text.contains("bad.ron:2:21: error: node `capture`: unknown kind `load_captur` (did you mean `load_capture`?)"),
         "{text}"
     );
-    assert!(text.contains("bad.ron:3:62: error: node `basis`: parameter `count`: expected int"), "{text}");
+    assert!(
+        text.contains("bad.ron:3:62: error: node `basis`: parameter `count`: expected an int, found string \"many\""),
+        "{text}"
+    );
     assert!(text.contains("required input `surface`"), "{text}");
     assert!(bssrdf(&["check", "graphs/controlled.ron"], &repo()).status.success());
+}
+
+#[test]
+fn a_set_value_of_the_wrong_type_is_quoted_with_the_type_expected() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("o");
+    let args = ["run", "graphs/controlled.ron", "--no-cache", "--set", "basis.count=abc", "--out"];
+    let o = bssrdf(&[&args[..], &[out.to_str().unwrap()]].concat(), &repo());
+    assert!(!o.status.success());
+    let text = stderr(&o);
+    assert!(text.contains("parameter `count` (from --set basis.count=abc): expected an int, got `abc`"), "{text}");
+    // Valid RON of another type is quoted as given too.
+    let o = bssrdf(&["check", "graphs/controlled.ron", "--set", "basis.count=2.5"], &repo());
+    assert!(stderr(&o).contains("(from --set basis.count=2.5): expected an int, got `2.5`"), "{}", stderr(&o));
 }
 
 #[test]

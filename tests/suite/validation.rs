@@ -36,7 +36,7 @@ fn every_problem_is_reported_at_once_with_positions() {
 )"#;
     let text = problems(graph, &[], &[]);
     let expect = [
-        ("graph.ron:3:44: error: node `a`: parameter `value`: expected float, found string \"high\"", "wrong type"),
+        ("graph.ron:3:44: error: node `a`: parameter `value`: expected a float, found string \"high\"", "wrong type"),
         ("graph.ron:3:59: error: node `a`: unknown parameter `colour`", "unknown parameter"),
         ("graph.ron:4:10: error: duplicate node id `a`", "duplicate id"),
         ("graph.ron:5:19: error: node `s`: unknown kind `ad` (did you mean `add`?)", "unknown kind"),
@@ -70,9 +70,10 @@ fn cycles_name_their_nodes() {
 fn overrides_name_what_they_got_wrong() {
     let graph = r#"(nodes: [(id: "a", kind: "number"), (id: "t", kind: "times_ten", inputs: (x: "a.value"))])"#;
     assert!(problems(graph, &["nobody.value=1"], &[]).contains("--set nobody.value=1: graph"));
-    assert!(problems(graph, &["a.value=abc"], &[]).contains("node `a`: parameter `value` (from --set): expected float"));
+    assert!(problems(graph, &["a.value=abc"], &[])
+        .contains("node `a`: parameter `value` (from --set a.value=abc): expected a float, got `abc`"));
     assert!(problems(graph, &["a.valu=3"], &[])
-        .contains("unknown parameter `valu` (from --set) for kind `number` (did you mean `value`?)"));
+        .contains("unknown parameter `valu` (from --set a.valu=3) for kind `number` (did you mean `value`?)"));
     assert!(problems(graph, &[], &["t=times_thousand"]).contains("unknown kind `times_thousand`"));
     assert!(problems(graph, &["a"], &[]).contains("expected NODE.PARAM=VALUE"));
 }

@@ -51,6 +51,35 @@ impl ParamType {
         }
     }
 
+    /// What a value of this type is, with its article, for messages: "an int", "a path",
+    /// "one of \"a\", \"b\"".
+    pub fn expected(&self) -> String {
+        match self {
+            ParamType::Bool => "a bool (true or false)".into(),
+            ParamType::Int => "an int".into(),
+            ParamType::Float => "a float".into(),
+            ParamType::String => "a string".into(),
+            ParamType::Path => "a path".into(),
+            ParamType::Folder(_) => "a folder".into(),
+            ParamType::Choice(_) => self.describe(),
+            ParamType::Vec3 => "three numbers (x, y, z)".into(),
+            ParamType::FloatList => "a list of numbers [a, b, ...]".into(),
+        }
+    }
+
+    /// Whether a value of this type is text: strings, paths, folders and choices.
+    pub fn is_text(&self) -> bool {
+        matches!(self, ParamType::String | ParamType::Path | ParamType::Folder(_) | ParamType::Choice(_))
+    }
+
+    /// Check a value as a user typed it on the command line (`--set NODE.PARAM=TEXT`): RON,
+    /// or, for a text type, plain text taken as the string. The error quotes the text.
+    pub fn check_text(&self, text: &str) -> Result<ron::Value, String> {
+        let as_ron = ron::from_str::<ron::Value>(text).ok().and_then(|v| self.check(&v).ok());
+        let as_string = || self.is_text().then(|| self.check(&ron::Value::String(text.to_string())).ok()).flatten();
+        as_ron.or_else(as_string).ok_or_else(|| format!("expected {}, got `{text}`", self.expected()))
+    }
+
     /// Check a value against this type, and normalise it (ints given for floats become
     /// floats). The error says what was expected.
     pub fn check(&self, value: &ron::Value) -> Result<ron::Value, String> {
@@ -61,7 +90,7 @@ impl ParamType {
         };
         let is_int =
             |v: &V| matches!(v, V::Number(n) if !matches!(n, ron::value::Number::F32(_) | ron::value::Number::F64(_)));
-        let wrong = || format!("expected {}, found {}", self.describe(), describe_value(value));
+        let wrong = || format!("expected {}, found {}", self.expected(), describe_value(value));
         match self {
             ParamType::Bool => matches!(value, V::Bool(_)).then(|| value.clone()).ok_or_else(wrong),
             ParamType::Int => is_int(value).then(|| value.clone()).ok_or_else(wrong),
