@@ -25,10 +25,16 @@ pub fn describe_json(node: &dyn Node) -> serde_json::Value {
         "params": node.params().iter().map(|p| json!({
             "name": p.name,
             "type": p.ty.describe(),
-            "default": ron::to_string(&p.default).unwrap_or_default(),
+            "default": typed(&p.default),
             "doc": p.doc,
         })).collect::<Vec<_>>(),
     })
+}
+
+/// A parameter's default as JSON of its own type: numbers, booleans, strings, lists as
+/// arrays (RON text only for what JSON cannot hold).
+fn typed(value: &ron::Value) -> serde_json::Value {
+    serde_json::to_value(value).unwrap_or_else(|_| json!(ron::to_string(value).unwrap_or_default()))
 }
 
 pub fn describe_text(node: &dyn Node) -> String {

@@ -227,6 +227,39 @@ fn the_catalogue_lists_every_kind_with_ports_and_defaults() {
 }
 
 #[test]
+fn the_json_catalogue_gives_every_default_in_its_own_type() {
+    let o = bssrdf(&["nodes", "--json"], &repo());
+    let all: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let mut seen = std::collections::BTreeSet::new();
+    for kind in all.as_array().unwrap() {
+        for p in kind["params"].as_array().unwrap() {
+            let (ty, default) = (p["type"].as_str().unwrap(), &p["default"]);
+            let numbers =
+                |n: usize| default.as_array().is_some_and(|a| a.iter().all(|x| x.is_number()) && a.len() >= n);
+            let ok = match ty {
+                "int" => default.is_i64() || default.is_u64(),
+                "float" => default.is_number(),
+                "bool" => default.is_boolean(),
+                "string" | "path" | "folder" => default.is_string(),
+                "(x, y, z)" => numbers(3) && default.as_array().unwrap().len() == 3,
+                "[float, ...]" => numbers(0),
+                _ if ty.starts_with("one of ") => default.is_string(),
+                _ => panic!("a parameter type the test does not know: {ty}"),
+            };
+            assert!(ok, "{}.{}: {ty} with default {default}", kind["kind"], p["name"]);
+            seen.insert(ty.split(' ').next().unwrap().to_string());
+        }
+    }
+    for ty in ["int", "float", "bool", "string", "path", "one", "(x,", "[float,"] {
+        assert!(seen.contains(ty), "no parameter of type {ty}: {seen:?}");
+    }
+    let one = bssrdf(&["nodes", "qmr_solve", "--json"], &repo());
+    let qmr: serde_json::Value = serde_json::from_slice(&one.stdout).unwrap();
+    let tolerance = qmr["params"].as_array().unwrap().iter().find(|p| p["name"] == "tolerance").unwrap();
+    assert!(tolerance["default"].is_f64(), "{tolerance}");
+}
+
+#[test]
 fn dot_draws_every_edge() {
     let o = bssrdf(&["dot", "graphs/controlled.ron"], &repo());
     let text = String::from_utf8_lossy(&o.stdout);
