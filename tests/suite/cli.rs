@@ -270,6 +270,13 @@ fn dot_draws_every_edge() {
 }
 
 #[test]
+fn the_readme_says_what_renders_the_output_of_dot() {
+    let readme = std::fs::read_to_string(repo().join("README.md")).unwrap();
+    let row = readme.lines().find(|l| l.starts_with("| `bssrdf dot")).expect("the command table has `bssrdf dot`");
+    assert!(row.contains("Graphviz's `dot`") && row.contains("package `graphviz`"), "{row}");
+}
+
+#[test]
 fn cache_stats_and_gc_report_sizes() {
     let tmp = tempfile::tempdir().unwrap();
     let cache = tmp.path().join("c");
