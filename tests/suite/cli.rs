@@ -110,6 +110,55 @@ fn a_set_value_of_the_wrong_type_is_quoted_with_the_type_expected() {
     assert!(stderr(&o).contains("(from --set basis.count=2.5): expected an int, got `2.5`"), "{}", stderr(&o));
 }
 
+/// Run the binary with its stderr going to a file, as a log redirected by a user is: what
+/// the file holds.
+fn stderr_to_file(args: &[&str], cwd: &Path, env: &[(&str, &str)]) -> String {
+    let file = cwd.join(format!("stderr-{}.txt", std::time::SystemTime::UNIX_EPOCH.elapsed().unwrap().as_nanos()));
+    let status = Command::new(env!("CARGO_BIN_EXE_bssrdf"))
+        .args(args)
+        .current_dir(cwd)
+        .env_remove("RUST_LOG")
+        .envs(env.iter().copied())
+        .stderr(std::fs::File::create(&file).unwrap())
+        .stdout(std::process::Stdio::null())
+        .status()
+        .expect("the binary runs");
+    let text = std::fs::read_to_string(&file).unwrap();
+    assert!(status.success(), "{args:?}: {text}");
+    text
+}
+
+/// A material in object widths, sized without a width: `size` warns.
+const WARNING_GRAPH: &str = r#"(nodes: [
+    (id: "material", kind: "dipole_profile", params: (unit: "object_width")),
+    (id: "size", kind: "profile_to_mm", params: (mm_per_unit: 0.0), inputs: (profile: "material.profile")),
+    (id: "save", kind: "save_profile", inputs: (profile: "size.profile")),
+])"#;
+
+/// `text` written to `dir/name`.
+fn graph_file(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let graph = dir.join(name);
+    std::fs::write(&graph, text).unwrap();
+    graph
+}
+
+#[test]
+fn logs_warnings_and_errors_redirected_to_a_file_have_no_colour_codes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let graph = graph_file(tmp.path(), "w.ron", WARNING_GRAPH);
+    let graph = graph.to_str().unwrap();
+    let run = ["run", graph, "--no-cache", "--out", "o"];
+    let warned = stderr_to_file(&run, tmp.path(), &[]);
+    assert!(warned.contains("warning: [size] the object's width is not known"), "{warned}");
+    let logged = stderr_to_file(&[&["-v"][..], &run].concat(), tmp.path(), &[]);
+    assert!(logged.contains("DEBUG") && logged.contains("warning: [size]"), "{logged}");
+    let failed = bssrdf(&["check", graph, "--set", "size.mm_per_unit=wide"], tmp.path());
+    assert!(!failed.status.success() && stderr(&failed).contains("error"), "{}", stderr(&failed));
+    for text in [&warned, &logged, &stderr(&failed)] {
+        assert!(!text.contains("\x1b["), "an escape code in\n{text}");
+    }
+}
+
 #[test]
 fn a_node_error_names_the_node_and_the_file_and_fails() {
     let o = bssrdf(
