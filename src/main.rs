@@ -14,7 +14,9 @@ use clap::{Args, Parser, Subcommand};
 #[derive(Parser)]
 #[command(name = "bssrdf", version, about = "BSSRDF estimation from single images, as graphs of cached nodes")]
 struct Cli {
-    /// More logging (-v: debug, -vv: trace); RUST_LOG overrides.
+    /// More logging from bssrdf's own crates (-v: debug, -vv: trace); RUST_LOG, when set,
+    /// replaces this (RUST_LOG=bssrdf=trace: everything of bssrdf's, which also covers its
+    /// crates bssrdf_nodes and bssrdf_api).
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     verbose: u8,
     #[command(subcommand)]
@@ -125,13 +127,17 @@ enum CacheAction {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // -v and -vv raise the level of the project's crates only (the engine, whose target is
+    // `bssrdf` as is the binary's, the node kinds and their API), not of the libraries
+    // below them; RUST_LOG, when set, says everything itself.
     let level = match cli.verbose {
         0 => "warn",
         1 => "debug",
         _ => "trace",
     };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(format!("warn,bssrdf={level},bssrdf_nodes={level},bssrdf_api={level}"))
+    });
     // Colour only for a person at a terminal: a log redirected to a file or read by another
     // program gets no escape codes (warnings and errors are printed plain either way).
     tracing_subscriber::fmt()

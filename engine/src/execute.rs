@@ -302,11 +302,14 @@ impl<'a> Coordinator<'a> {
         let Some(inputs) = self.inputs_of(i) else { return };
         let (key, print) = node_key(self.plan, i, &self.statics[i], inputs, &self.keys);
         let key = self.recipe.as_ref().map_or(key, |recipe| recipe[i]);
+        let node = &self.plan.nodes[i];
+        tracing::trace!("node `{}` ({}): key {} from {:?}", node.id, node.kind.kind(), key.hex(), print.inputs);
         self.keys[i] = Some(key);
         self.prints[i] = Some(print);
         let Some(store) = self.store else { return self.must_run(i, scope, tx) };
         match store.meta(&key) {
             Ok(meta) => {
+                tracing::trace!("node `{}`: cache hit, key {}", self.plan.nodes[i].id, key.hex());
                 self.state[i] = State::Cached;
                 self.learn(i, meta, scope, tx);
                 if self.wanted[i] || self.targets.contains(&i) {
@@ -314,6 +317,7 @@ impl<'a> Coordinator<'a> {
                 }
             }
             Err(miss) => {
+                tracing::trace!("node `{}`: cache miss ({miss:?}), key {}; it runs", self.plan.nodes[i].id, key.hex());
                 self.note_miss(i, &miss);
                 self.must_run(i, scope, tx)
             }
@@ -377,6 +381,7 @@ impl<'a> Coordinator<'a> {
         self.state[i] = State::Loading;
         let store = self.store.expect("only cached nodes are loaded");
         let key = self.keys[i].expect("a cached node is keyed");
+        tracing::trace!("node `{}`: loading its values from the cache, key {}", self.plan.nodes[i].id, key.hex());
         let tx = tx.clone();
         self.in_flight += 1;
         scope.spawn(move |_| {
@@ -415,6 +420,7 @@ impl<'a> Coordinator<'a> {
             Vec::new()
         };
         self.state[i] = State::Running;
+        tracing::trace!("node `{}`: its inputs are here; starting it", node.id);
         self.events.push(Event::Started(node.id.clone()));
         if let Some(bar) = &self.overall {
             bar.inc_length(1);

@@ -135,6 +135,12 @@ const WARNING_GRAPH: &str = r#"(nodes: [
     (id: "save", kind: "save_profile", inputs: (profile: "size.profile")),
 ])"#;
 
+/// Two quick nodes of the pipeline: a measured material, saved.
+const SMALL_GRAPH: &str = r#"(nodes: [
+    (id: "material", kind: "dipole_profile", params: (material: "marble")),
+    (id: "save", kind: "save_json", params: (file: "marble.json"), inputs: (record: "material.record")),
+])"#;
+
 /// `text` written to `dir/name`.
 fn graph_file(dir: &Path, name: &str, text: &str) -> PathBuf {
     let graph = dir.join(name);
@@ -157,6 +163,25 @@ fn logs_warnings_and_errors_redirected_to_a_file_have_no_colour_codes() {
     for text in [&warned, &logged, &stderr(&failed)] {
         assert!(!text.contains("\x1b["), "an escape code in\n{text}");
     }
+}
+
+#[test]
+fn two_v_and_rust_log_give_trace_lines_of_the_engine_and_one_v_does_not() {
+    let tmp = tempfile::tempdir().unwrap();
+    let graph = graph_file(tmp.path(), "g.ron", SMALL_GRAPH);
+    let run = |flags: &[&str], env: &[(&str, &str)]| {
+        let args = ["run", graph.to_str().unwrap(), "--out", "o"];
+        stderr_to_file(&[&args[..], flags].concat(), tmp.path(), env)
+    };
+    let trace = run(&["-vv", "--cache-dir", "c"], &[]);
+    assert!(trace.lines().any(|l| l.contains(" TRACE ") && l.contains("key")), "{trace}");
+    assert!(trace.contains("cache miss") && trace.contains(" DEBUG "), "{trace}");
+    let again = run(&["--cache-dir", "c"], &[("RUST_LOG", "bssrdf=trace")]);
+    assert!(again.lines().any(|l| l.contains(" TRACE ") && l.contains("cache hit")), "{again}");
+    // Nodes that run log at debug level.
+    let debug = run(&["-v", "--no-cache"], &[]);
+    assert!(debug.contains(" DEBUG ") && !debug.contains(" TRACE "), "{debug}");
+    assert!(!run(&["--no-cache"], &[]).contains(" DEBUG "));
 }
 
 #[test]
@@ -407,15 +432,7 @@ fn a_file_the_capture_does_not_read_reruns_nothing_and_one_it_reads_reruns_its_r
 #[test]
 fn cache_commands_find_the_cache_run_used_and_never_make_one() {
     let tmp = tempfile::tempdir().unwrap();
-    let graph = tmp.path().join("g.ron");
-    std::fs::write(
-        &graph,
-        r#"(nodes: [
-            (id: "material", kind: "dipole_profile", params: (material: "marble")),
-            (id: "save", kind: "save_json", params: (file: "marble.json"), inputs: (record: "material.record")),
-        ])"#,
-    )
-    .unwrap();
+    let graph = graph_file(tmp.path(), "g.ron", SMALL_GRAPH);
     let (g, out) = (graph.to_str().unwrap(), tmp.path().join("o"));
     assert!(bssrdf(&["run", g, "--out", out.to_str().unwrap()], tmp.path()).status.success());
     // From another folder, the graph names the cache `run` used (beside it).
