@@ -120,8 +120,16 @@ enum CacheAction {
     Stats,
     /// Remove least recently used entries until the cache is at most --max-size.
     Gc {
+        /// The most the cache may keep: a number and a unit, case-insensitive: kB, MB, GB, TB
+        /// are powers of 1000; KiB, MiB, GiB, TiB and K, M, G, T alone powers of 1024 (1G =
+        /// 1 GiB); B is bytes. A number without a unit is bytes and must be 0 (empty the
+        /// cache) or at least 1048576 (1 MiB): `--max-size 500` is refused, not taken as 500
+        /// bytes; write 500B for that.
         #[arg(long, value_name = "SIZE")]
         max_size: String,
+        /// Say what would be removed (entries and bytes) and remove nothing.
+        #[arg(long)]
+        dry_run: bool,
     },
 }
 
@@ -279,8 +287,21 @@ fn run(command: Command) -> Result<ExitCode> {
                         human(s.bytes)
                     ))?;
                 }
-                CacheAction::Gc { max_size } => {
+                CacheAction::Gc { max_size, dry_run } => {
                     let max = parse_size(&max_size).map_err(|e| anyhow!("--max-size {e}"))?;
+                    if dry_run {
+                        let (would, s) = (store.gc_dry_run(max), store.stats());
+                        say(format_args!(
+                            "would remove {} entries and {} fingerprint or leftover files ({}); {} entries, {} \
+                             would be left; nothing removed (--dry-run)\n",
+                            would.entries,
+                            would.other_files,
+                            human(would.bytes),
+                            s.entries.saturating_sub(would.entries),
+                            human(s.bytes.saturating_sub(would.bytes))
+                        ))?;
+                        return Ok(ExitCode::SUCCESS);
+                    }
                     let removed = store.gc(max);
                     let s = store.stats();
                     say(format_args!(

@@ -278,6 +278,15 @@ impl Store {
     /// Remove least recently used files (entries and fingerprints alike, leftover temporary
     /// files first) until the total size is at most `max_bytes`. Returns what was removed.
     pub fn gc(&self, max_bytes: u64) -> Stats {
+        self.collect(max_bytes, true)
+    }
+
+    /// What [`Store::gc`] would remove, removing nothing.
+    pub fn gc_dry_run(&self, max_bytes: u64) -> Stats {
+        self.collect(max_bytes, false)
+    }
+
+    fn collect(&self, max_bytes: u64, remove: bool) -> Stats {
         let mut files = self.files();
         files.sort_by_key(|f| f.3);
         let mut total: u64 = files.iter().map(|f| f.2).sum();
@@ -286,7 +295,7 @@ impl Store {
             if total <= max_bytes {
                 break;
             }
-            if fs::remove_file(&path).is_ok() {
+            if !remove || fs::remove_file(&path).is_ok() {
                 total -= size;
                 removed.add(is_entry, size);
             }
@@ -376,19 +385,81 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     result
 }
 
-/// Parse sizes like `1G`, `500M`, `64K`, `1000`.
+/// The smallest size `parse_size` takes without a unit (other than 0): a plain number is
+/// bytes, and a few hundred bytes would empty any cache; `500` meant as 500 MB must not.
+pub const SMALLEST_BARE_SIZE: u64 = 1 << 20;
+
+/// Parse a size: a number, then a unit, case-insensitive: `B`; `kB`, `MB`, `GB`, `TB`
+/// (powers of 1000); `KiB`, `MiB`, `GiB`, `TiB` and `K`, `M`, `G`, `T` alone (powers of
+/// 1024). A number without a unit is bytes, and must be 0 or at least
+/// [`SMALLEST_BARE_SIZE`]; a smaller number of bytes is written with `B` (`500B`).
 pub fn parse_size(text: &str) -> Result<u64, String> {
     let t = text.trim();
-    let (num, mult) = match t.chars().last().map(|c| c.to_ascii_uppercase()) {
-        Some('K') => (&t[..t.len() - 1], 1u64 << 10),
-        Some('M') => (&t[..t.len() - 1], 1 << 20),
-        Some('G') => (&t[..t.len() - 1], 1 << 30),
-        Some('T') => (&t[..t.len() - 1], 1 << 40),
-        _ => (t, 1),
+    let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+    let (num, unit) = (&t[..split], t[split..].trim());
+    let bad = || format!("`{text}` is not a size like 100MB, 1G, 500k, 2GiB or 1048576 (bytes)");
+    let value: f64 = num.parse().map_err(|_| bad())?;
+    let unit = unit.to_ascii_lowercase();
+    let mult: u64 = match unit.as_str() {
+        "" | "b" => 1,
+        "k" | "ki" | "kib" => 1 << 10,
+        "m" | "mi" | "mib" => 1 << 20,
+        "g" | "gi" | "gib" => 1 << 30,
+        "t" | "ti" | "tib" => 1 << 40,
+        "kb" => 1_000,
+        "mb" => 1_000_000,
+        "gb" => 1_000_000_000,
+        "tb" => 1_000_000_000_000,
+        _ => return Err(bad()),
     };
-    let value: f64 = num.trim().parse().map_err(|_| format!("`{text}` is not a size like 1G, 500M or 64K"))?;
-    if value < 0.0 {
-        return Err(format!("`{text}`: a size cannot be negative"));
+    let bytes = value * mult as f64;
+    if !bytes.is_finite() || bytes >= u64::MAX as f64 {
+        return Err(bad());
     }
-    Ok((value * mult as f64) as u64)
+    let bytes = bytes as u64;
+    if unit.is_empty() && bytes != 0 && bytes < SMALLEST_BARE_SIZE {
+        return Err(format!(
+            "`{text}` has no unit, so it is {bytes} bytes, which would empty the cache: write a unit \
+             ({num}M, {num}MB, {num}G), `{num}B` if you mean bytes, or 0 to empty the cache"
+        ));
+    }
+    Ok(bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_size;
+
+    #[test]
+    fn sizes_take_decimal_and_binary_units_in_any_case() {
+        for (text, bytes) in [
+            ("100MB", 100_000_000),
+            ("100mb", 100_000_000),
+            ("1G", 1 << 30),
+            ("1g", 1 << 30),
+            ("1GB", 1_000_000_000),
+            ("500k", 500 << 10),
+            ("500kB", 500_000),
+            ("2GiB", 2 << 30),
+            ("2 gib", 2 << 30),
+            ("1.5M", 3 << 19),
+            ("1048576", 1 << 20),
+            ("5000000", 5_000_000),
+            ("0", 0),
+            ("500B", 500),
+            ("1T", 1 << 40),
+        ] {
+            assert_eq!(parse_size(text), Ok(bytes), "{text}");
+        }
+    }
+
+    #[test]
+    fn a_small_number_without_a_unit_is_refused_and_nonsense_named() {
+        let e = parse_size("500").unwrap_err();
+        assert!(e.contains("`500` has no unit") && e.contains("500M") && e.contains("500B"), "{e}");
+        for bad in ["lots", "-1G", "1X", "G", "", "1.2.3M", "1e999G"] {
+            let e = parse_size(bad).unwrap_err();
+            assert!(e.contains(&format!("`{bad}`")), "{bad}: {e}");
+        }
+    }
 }

@@ -369,6 +369,44 @@ fn cache_stats_and_gc_report_sizes() {
         .success());
 }
 
+/// [`SMALL_GRAPH`] run once into the cache folder `dir/c`.
+fn small_cache(dir: &Path) -> PathBuf {
+    let graph = graph_file(dir, "g.ron", SMALL_GRAPH);
+    let o = bssrdf(&["run", graph.to_str().unwrap(), "--out", "o", "--cache-dir", "c"], dir);
+    assert!(o.status.success(), "{}", stderr(&o));
+    dir.join("c")
+}
+
+#[test]
+fn gc_takes_sizes_with_units_refuses_a_small_bare_number_and_can_dry_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = small_cache(tmp.path());
+    let c = cache.to_str().unwrap();
+    let gc = |args: &[&str]| bssrdf(&[&["cache", "gc", "--cache-dir", c][..], args].concat(), tmp.path());
+    let stdout = |o: &Output| String::from_utf8_lossy(&o.stdout).into_owned();
+    let entries = || {
+        let o = bssrdf(&["cache", "stats", "--cache-dir", c], tmp.path());
+        stdout(&o).split(": ").nth(1).unwrap().split(' ').next().unwrap().parse::<u64>().unwrap()
+    };
+    assert_eq!(entries(), 2);
+    // 500 bytes would empty the cache: a bare number that small is refused, nothing removed.
+    let o = gc(&["--max-size", "500"]);
+    assert!(!o.status.success() && stderr(&o).contains("`500` has no unit"), "{}", stderr(&o));
+    assert_eq!(entries(), 2);
+    for size in ["1G", "100MB", "500k", "2GiB", "1048576", "64KIB"] {
+        let o = gc(&["--max-size", size]);
+        assert!(o.status.success() && stdout(&o).starts_with("removed 0 entries"), "{size}: {}", stderr(&o));
+    }
+    let o = gc(&["--max-size", "0", "--dry-run"]);
+    assert!(o.status.success() && stdout(&o).starts_with("would remove 2 entries"), "{}", stdout(&o));
+    assert!(stdout(&o).contains("nothing removed"), "{}", stdout(&o));
+    assert_eq!(entries(), 2, "--dry-run removed entries");
+    let o = gc(&["--max-size", "0"]);
+    assert!(stdout(&o).contains("removed 2 entries") && stdout(&o).contains("0 entries, 0 B left"), "{}", stdout(&o));
+    let help = stdout(&bssrdf(&["cache", "gc", "--help"], tmp.path()));
+    assert!(help.contains("powers of 1024") && help.contains("--dry-run") && help.contains("1 MiB"), "{help}");
+}
+
 #[test]
 fn a_damaged_cache_entry_is_reported_once() {
     let tmp = tempfile::tempdir().unwrap();
