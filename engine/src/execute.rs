@@ -432,8 +432,7 @@ impl<'a> Coordinator<'a> {
             bar.enable_steady_tick(std::time::Duration::from_millis(120));
             bar
         });
-        let (store, key, print, graph) =
-            (self.store, self.keys[i].expect("keyed"), self.prints[i].clone(), &self.plan.graph_path);
+        let (store, key, print) = (self.store, self.keys[i].expect("keyed"), self.prints[i].clone());
         let tx = tx.clone();
         self.in_flight += 1;
         scope.spawn(move |_| {
@@ -481,13 +480,18 @@ impl<'a> Coordinator<'a> {
                 };
                 let meta = Meta { digests, warnings: own.clone() };
                 if let Some(store) = store {
-                    if let Err(e) = store.put(&key, &outputs, &meta) {
-                        let msg = format!("node {label}: could not write its cache entry: {e}");
-                        tracing::debug!("{msg}");
-                        cache_warning = Some(msg);
-                    }
-                    if let Some(print) = &print {
-                        let _ = store.save_fingerprint(graph, &node.id, print);
+                    // The entry, then what its key was made of (for `explain`).
+                    match store.put(&key, &outputs, &meta) {
+                        Err(e) => {
+                            let msg = format!("node {label}: could not write its cache entry: {e}");
+                            tracing::debug!("{msg}");
+                            cache_warning = Some(msg);
+                        }
+                        Ok(()) => {
+                            if let Some(print) = &print {
+                                let _ = store.save_fingerprint(&key, print);
+                            }
+                        }
                     }
                 }
                 tracing::debug!("ran {label} in {seconds:.3} s");

@@ -47,6 +47,18 @@ impl Key {
     pub fn hex(&self) -> String {
         self.0.iter().map(|b| format!("{b:02x}")).collect()
     }
+
+    /// The key [`Key::hex`] wrote, or `None` for text that is not 64 hex digits.
+    pub fn from_hex(text: &str) -> Option<Key> {
+        if text.len() != 64 || !text.is_ascii() {
+            return None;
+        }
+        let mut bytes = [0u8; 32];
+        for (b, pair) in bytes.iter_mut().zip(text.as_bytes().chunks(2)) {
+            *b = u8::from_str_radix(std::str::from_utf8(pair).ok()?, 16).ok()?;
+        }
+        Some(Key(bytes))
+    }
 }
 
 impl fmt::Debug for Key {
@@ -69,10 +81,14 @@ pub struct Fingerprint {
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub ids: Vec<String>,
     pub key: String,
+    /// The id of the node it is of: not part of the key (a node keeps its cache when
+    /// renamed), only for `explain` to say whose cached result it compares with.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub node: String,
 }
 
 /// The parts of every node's key that are known before anything runs: kind, version and
-/// parameters (files hashed); inputs, ids and key left empty.
+/// parameters (files hashed), and the node's id (not hashed); inputs, ids and key left empty.
 pub fn plan_prints(plan: &Plan) -> Vec<Fingerprint> {
     plan.nodes
         .iter()
@@ -93,6 +109,7 @@ pub fn plan_prints(plan: &Plan) -> Vec<Fingerprint> {
                 inputs: Default::default(),
                 ids: Vec::new(),
                 key: String::new(),
+                node: node.id.clone(),
             }
         })
         .collect()

@@ -7,8 +7,11 @@
 //!   (postcard): the digest of each output value by port **and the node's warnings**, which
 //!   are part of its result; the scheduler reads it alone, without the values, to key the
 //!   nodes downstream and to list the warnings. Then the payload: the output values.
-//! - `fingerprints/<graph hash>/<node id>.json`: what each node's key was made of at its
-//!   last run, so `explain` can say why a node is dirty.
+//! - `fingerprints/ab/abcdef....json`: what the key of the entry of that name was made of
+//!   (kind, version, parameters, the digests of the values read), so `explain` can say how a
+//!   node's would-be key differs from the entries the cache holds. A fingerprint lives and
+//!   goes with its entry: gc removes the two together, and first a fingerprint whose entry is
+//!   gone (or one of the layout before, `fingerprints/<graph hash>/<node id>.json`).
 //!
 //! The entry format is versioned in the header, not in the key (a key names a computation,
 //! see [`crate::key`]): the magic is `BSSRDFC4` for the current format; `BSSRDFC1` entries
@@ -23,7 +26,7 @@
 //! missing, so the caller recomputes it. Reads refresh the entry's modification time, which
 //! `gc` uses as last-use time. `stats` and `gc` cover every file the store writes: entries,
 //! fingerprints, and temporary files a killed writer left (older than ten minutes; they go
-//! first).
+//! first, with the fingerprints of no entry).
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -222,61 +225,90 @@ impl Store {
         write_atomic(&self.entry_path(key), &bytes)
     }
 
-    fn fingerprint_path(&self, graph: &Path, node_id: &str) -> PathBuf {
-        let graph_key = blake3::hash(graph.to_string_lossy().as_bytes()).to_hex();
-        self.root.join("fingerprints").join(&graph_key[..16]).join(format!("{node_id}.json"))
+    fn fingerprint_path(&self, key: &Key) -> PathBuf {
+        let hex = key.hex();
+        self.root.join("fingerprints").join(&hex[..2]).join(format!("{hex}.json"))
     }
 
-    pub fn save_fingerprint(&self, graph: &Path, node_id: &str, print: &Fingerprint) -> std::io::Result<()> {
+    /// Keep what the key of the entry `key` was made of, beside it (written after the entry:
+    /// see [`Store::gc`]).
+    pub fn save_fingerprint(&self, key: &Key, print: &Fingerprint) -> std::io::Result<()> {
         let bytes = serde_json::to_vec_pretty(print).map_err(std::io::Error::other)?;
-        write_atomic(&self.fingerprint_path(graph, node_id), &bytes)
+        write_atomic(&self.fingerprint_path(key), &bytes)
     }
 
-    pub fn load_fingerprint(&self, graph: &Path, node_id: &str) -> Option<Fingerprint> {
-        let bytes = fs::read(self.fingerprint_path(graph, node_id)).ok()?;
-        serde_json::from_slice(&bytes).ok()
-    }
-
-    /// Every file the store wrote, with whether it is an entry, its size and its last use
-    /// (modification time; leftover temporary files count as unused since the epoch, so gc
-    /// removes them first). Temporary files younger than [`TEMP_GRACE`] are left out.
-    fn files(&self) -> Vec<(PathBuf, bool, u64, SystemTime)> {
-        let mut out = Vec::new();
-        let now = SystemTime::now();
-        for (top, is_entry) in [("objects", true), ("fingerprints", false)] {
-            let Ok(dirs) = fs::read_dir(self.root.join(top)) else { continue };
-            for dir in dirs.flatten() {
-                let Ok(files) = fs::read_dir(dir.path()) else { continue };
-                for f in files.flatten() {
-                    let Ok(meta) = f.metadata() else { continue };
-                    if !meta.is_file() {
-                        continue;
-                    }
-                    let modified = meta.modified().unwrap_or(SystemTime::UNIX_EPOCH);
-                    if f.file_name().to_string_lossy().starts_with('.') {
-                        let age = now.duration_since(modified).unwrap_or_default();
-                        if age >= TEMP_GRACE {
-                            out.push((f.path(), false, meta.len(), SystemTime::UNIX_EPOCH));
-                        }
-                        continue;
-                    }
-                    out.push((f.path(), is_entry, meta.len(), modified));
+    /// The fingerprints of the current-format entries the store holds, one per entry, in
+    /// the order of their keys. An entry written without one (by a run killed between the
+    /// two writes) is not here.
+    pub fn fingerprints(&self) -> Vec<Fingerprint> {
+        let mut prints = BTreeMap::new();
+        for (path, _, _) in listing(&self.root.join("fingerprints")) {
+            if path.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')) {
+                continue;
+            }
+            let Some(print) = fs::read(&path).ok().and_then(|b| serde_json::from_slice::<Fingerprint>(&b).ok()) else {
+                continue;
+            };
+            match Key::from_hex(&print.key) {
+                Some(key) if self.contains(&key) => {
+                    prints.insert(key, print);
                 }
+                _ => {}
             }
         }
-        out
+        prints.into_values().collect()
+    }
+
+    /// What gc may remove, each as a whole: an entry with its fingerprint, or a file that
+    /// belongs to no entry (a leftover temporary file, a fingerprint whose entry is gone),
+    /// whose last use counts as the epoch, so it goes first. Temporary files younger than
+    /// [`TEMP_GRACE`] are left out.
+    ///
+    /// Fingerprints are listed before the entries, and a run writes an entry before its
+    /// fingerprint, so a fingerprint listed has its entry listed too: one written meanwhile
+    /// is not taken for a fingerprint without an entry.
+    fn units(&self) -> Vec<Unit> {
+        let now = SystemTime::now();
+        let prints = listing(&self.root.join("fingerprints"));
+        let mut loose = Vec::new();
+        let mut entries = BTreeMap::new();
+        for (path, size, modified) in listing(&self.root.join("objects")) {
+            let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            if name.starts_with('.') {
+                if !young(modified, now) {
+                    loose.push(Unit::loose(path, size));
+                }
+            } else {
+                let stats = Stats { entries: 1, other_files: 0, bytes: size };
+                entries.insert(name, Unit { paths: vec![path], stats, last_use: modified });
+            }
+        }
+        for (path, size, modified) in prints {
+            let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            match name.strip_suffix(".json").and_then(|entry| entries.get_mut(entry)) {
+                Some(unit) => {
+                    unit.paths.push(path);
+                    unit.stats.add_all(&Stats::other(size));
+                }
+                None if name.starts_with('.') && young(modified, now) => {}
+                None => loose.push(Unit::loose(path, size)),
+            }
+        }
+        loose.extend(entries.into_values());
+        loose
     }
 
     pub fn stats(&self) -> Stats {
         let mut stats = Stats::default();
-        for (_, is_entry, size, _) in self.files() {
-            stats.add(is_entry, size);
+        for unit in self.units() {
+            stats.add_all(&unit.stats);
         }
         stats
     }
 
-    /// Remove least recently used files (entries and fingerprints alike, leftover temporary
-    /// files first) until the total size is at most `max_bytes`. Returns what was removed.
+    /// Remove least recently used entries, each with its fingerprint (leftover temporary
+    /// files and fingerprints of no entry first), until the total size is at most
+    /// `max_bytes`. Returns what was removed.
     pub fn gc(&self, max_bytes: u64) -> Stats {
         self.collect(max_bytes, true)
     }
@@ -287,31 +319,78 @@ impl Store {
     }
 
     fn collect(&self, max_bytes: u64, remove: bool) -> Stats {
-        let mut files = self.files();
-        files.sort_by_key(|f| f.3);
-        let mut total: u64 = files.iter().map(|f| f.2).sum();
+        let mut units = self.units();
+        units.sort_by_key(|u| u.last_use);
+        let mut total: u64 = units.iter().map(|u| u.stats.bytes).sum();
         let mut removed = Stats::default();
-        for (path, is_entry, size, _) in files {
+        for unit in units {
             if total <= max_bytes {
                 break;
             }
-            if !remove || fs::remove_file(&path).is_ok() {
-                total -= size;
-                removed.add(is_entry, size);
+            if remove {
+                // The entry first: while it stays, so does its fingerprint.
+                let (first, rest) = unit.paths.split_first().expect("a unit has a file");
+                if fs::remove_file(first).is_err() {
+                    continue;
+                }
+                for p in rest {
+                    let _ = fs::remove_file(p);
+                }
             }
+            total -= unit.stats.bytes;
+            removed.add_all(&unit.stats);
         }
         removed
     }
 }
 
-impl Stats {
-    fn add(&mut self, is_entry: bool, size: u64) {
-        if is_entry {
-            self.entries += 1;
-        } else {
-            self.other_files += 1;
+/// Files gc removes together (see [`Store::units`]): an entry and its fingerprint, or one
+/// file that belongs to no entry.
+struct Unit {
+    paths: Vec<PathBuf>,
+    stats: Stats,
+    last_use: SystemTime,
+}
+
+impl Unit {
+    /// A file of no entry: unused since the epoch, so gc takes it first.
+    fn loose(path: PathBuf, size: u64) -> Unit {
+        Unit { paths: vec![path], stats: Stats::other(size), last_use: SystemTime::UNIX_EPOCH }
+    }
+}
+
+/// Whether a temporary file modified at `modified` may be a write in progress.
+fn young(modified: SystemTime, now: SystemTime) -> bool {
+    now.duration_since(modified).unwrap_or_default() < TEMP_GRACE
+}
+
+/// The regular files two levels under `top` (`top/shard/file`): path, size, modification time.
+fn listing(top: &Path) -> Vec<(PathBuf, u64, SystemTime)> {
+    let mut out = Vec::new();
+    let Ok(dirs) = fs::read_dir(top) else { return out };
+    for dir in dirs.flatten() {
+        let Ok(files) = fs::read_dir(dir.path()) else { continue };
+        for f in files.flatten() {
+            let Ok(meta) = f.metadata() else { continue };
+            if meta.is_file() {
+                out.push((f.path(), meta.len(), meta.modified().unwrap_or(SystemTime::UNIX_EPOCH)));
+            }
         }
-        self.bytes += size;
+    }
+    out.sort();
+    out
+}
+
+impl Stats {
+    /// One file that is not an entry.
+    fn other(bytes: u64) -> Stats {
+        Stats { entries: 0, other_files: 1, bytes }
+    }
+
+    fn add_all(&mut self, other: &Stats) {
+        self.entries += other.entries;
+        self.other_files += other.other_files;
+        self.bytes += other.bytes;
     }
 }
 

@@ -200,15 +200,20 @@ fn gc_removes_least_recently_used_entries_first() {
             std::fs::File::options().write(true).open(&path).unwrap().set_modified(hour_ago).unwrap();
         }
     }
-    // Fingerprints were written with the entries: age them too, so only the savers are recent.
+    // An entry's fingerprint goes and stays with it, whatever its own age.
     for dir in std::fs::read_dir(store.root().join("fingerprints")).unwrap().flatten() {
         for f in std::fs::read_dir(dir.path()).unwrap().flatten() {
+            if savers.iter().any(|k| f.path().ends_with(format!("{k}.json"))) {
+                keep += std::fs::metadata(f.path()).unwrap().len();
+            }
             std::fs::File::options().write(true).open(f.path()).unwrap().set_modified(hour_ago).unwrap();
         }
     }
+    let dry = store.gc_dry_run(keep);
+    assert_eq!((dry.entries, dry.other_files, store.stats().entries), (4, 4, 6), "{dry:?}");
     store.gc(keep);
     let after = store.stats();
-    assert_eq!((after.entries, after.bytes), (2, keep), "{after:?}");
+    assert_eq!((after.entries, after.other_files, after.bytes), (2, 2, keep), "{after:?}");
     // The nodes upstream rerun to key the savers, give the same values, and the savers' kept
     // entries serve them.
     let run = session.run(&s.request(&[], &[]), &s.config("out")).unwrap();
@@ -237,10 +242,7 @@ fn a_rerun_that_gives_the_same_value_leaves_everything_below_it_cached() {
     assert_eq!(read(&s.path("out1/big.json")), read(&s.path("out2/big.json")));
     // `explain` says, before a run, that what is below a changed node reruns only if its
     // value changes.
-    let request = s.request(&["sum.count=4"], &[]);
-    let plan = session.plan(&request).unwrap();
-    let store = session.open_store(&request, &s.config("out3")).unwrap();
-    let text = bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref()));
+    let text = s.explain(&["sum.count=4"], &[]);
     assert!(text.contains("[DIRTY] sum (add): parameter `count` changed: 3 -> 4"), "{text}");
     assert!(text.contains("[MAYBE] big (times_ten): reruns only if the value of `sum` changes"), "{text}");
     // A change that does change the value reruns everything below.
@@ -253,13 +255,41 @@ fn explain_names_the_changed_parameter_and_the_dirty_upstream() {
     let s = Scratch::with_graph(DIAMOND);
     let session = s.session();
     session.run(&s.request(&[], &[]), &s.config("out")).unwrap();
-    let request = s.request(&["sum.bias=2"], &[]);
-    let plan = session.plan(&request).unwrap();
-    let store = session.open_store(&request, &s.config("out")).unwrap();
-    let text = bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref()));
+    let text = s.explain(&["sum.bias=2"], &[]);
     assert!(text.contains("[FRESH] a (number)"), "{text}");
     assert!(text.contains("[DIRTY] sum (add): parameter `bias` changed: 0.0 -> 2.0"), "{text}");
     assert!(text.contains("[MAYBE] big (times_ten): reruns only if the value of `sum` changes"), "{text}");
+}
+
+#[test]
+fn explain_compares_with_the_entries_the_cache_holds_not_with_the_last_run() {
+    let s = Scratch::with_graph(DIAMOND);
+    let session = s.session();
+    let first = session.run(&s.request(&[], &[]), &s.config("out1")).unwrap();
+    // Every node's last run is on another value of `a`; the first run's entries stay.
+    session.run(&s.request(&["a.value=5"], &[]), &s.config("out2")).unwrap();
+    let text = s.explain(&["sum.bias=2"], &[]);
+    let line = |text: &str, id: &str| text.lines().find(|l| l.contains(&format!("] {id} ("))).unwrap().to_string();
+    assert_eq!(line(&text, "a"), "[FRESH] a (number)", "{text}");
+    // `a` and `b` are fresh and the cache holds `sum`'s result on their values: only the
+    // parameter differs, and no input is said to have changed.
+    assert_eq!(line(&text, "sum"), "[DIRTY] sum (add): parameter `bias` changed: 0.0 -> 2.0", "{text}");
+    assert_eq!(line(&text, "big"), "[MAYBE] big (times_ten): reruns only if the value of `sum` changes", "{text}");
+    // A node with no result of its own is compared with the nearest of its kind, named.
+    assert!(line(&text, "unused").starts_with("[DIRTY] unused (number): compared with the result of node `"), "{text}");
+    // Without `sum`'s result on those values (gc took it), that is the reason: not a change.
+    let key = &first.report.nodes.iter().find(|n| n.id == "sum").unwrap().key;
+    std::fs::remove_file(s.path(".bssrdf-cache/objects").join(&key[..2]).join(key)).unwrap();
+    let text = s.explain(&[], &[]);
+    let sum = line(&text, "sum");
+    assert!(
+        sum.starts_with(
+            "[DIRTY] sum (add): the cache holds no result of these parameters made from the values it reads now"
+        ) && sum.contains("other values of `a`")
+            && !sum.contains("changed"),
+        "{text}"
+    );
+    assert_eq!(line(&text, "big"), "[MAYBE] big (times_ten): reruns only if the value of `sum` changes", "{text}");
 }
 
 #[test]

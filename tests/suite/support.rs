@@ -34,6 +34,13 @@ impl Scratch {
     pub fn config(&self, out: &str) -> RunConfig {
         RunConfig { out_dir: Some(self.path(out)), ..RunConfig::default() }
     }
+    /// What `bssrdf explain` says of the graph with these overrides, against its cache.
+    pub fn explain(&self, sets: &[&str], swaps: &[&str]) -> String {
+        let (session, request) = (self.session(), self.request(sets, swaps));
+        let plan = session.plan(&request).unwrap();
+        let store = session.open_store(&request, &RunConfig::default()).unwrap();
+        bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref()))
+    }
 }
 
 pub fn read(path: &Path) -> Vec<u8> {

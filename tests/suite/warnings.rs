@@ -118,9 +118,7 @@ fn renaming_a_node_that_warned_renames_it_in_the_list_and_downstream() {
     assert_eq!(seen(&s, "out2"), one("suspect"));
     // `explain` says why: the list is named after `list` (its fingerprint), so it compares.
     std::fs::write(s.graph(), rename("suspect2")).unwrap();
-    let plan = session.plan(&s.request(&[], &[])).unwrap();
-    let store = session.open_store(&s.request(&[], &[]), &s.config("out2")).unwrap();
-    let text = bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref()));
+    let text = s.explain(&[], &[]);
     assert!(text.contains("[DIRTY] list (save_warnings): its id or the ids or order of its upstream nodes"), "{text}");
     assert!(text.contains("[FRESH] suspect2 (doubtful)"), "{text}");
 }
@@ -169,12 +167,11 @@ fn entries_of_the_older_format_are_misses_recomputed_and_replaced() {
         bytes[..8].copy_from_slice(b"BSSRDFC1");
         std::fs::write(&path, bytes).unwrap();
     }
+    let text = s.explain(&[], &[]);
     let request = s.request(&[], &[]);
-    let plan = session.plan(&request).unwrap();
-    let store = session.open_store(&request, &s.config("out2")).unwrap();
-    let text = bssrdf::explain::format(&bssrdf::explain::explain(&plan, store.as_ref()));
     assert!(text.contains("[DIRTY] a (number): its cache entry is in an older format"), "{text}");
-    assert!(text.contains("[MAYBE] doubt (doubtful): reruns only if the value of `a` changes"), "{text}");
+    // No entry of the current format is left to serve the nodes below, whatever `a` gives.
+    assert!(text.contains("[DIRTY] doubt (doubtful): the cache holds no usable result of kind `doubtful`"), "{text}");
     let rerun = session.run(&request, &s.config("out2")).unwrap();
     let log = EventLog::of(&rerun.report);
     assert_eq!(log.ran().len(), 8, "every entry is outdated: {:?}", log.ran());
