@@ -14,7 +14,9 @@ use clap::{Args, Parser, Subcommand};
 #[derive(Parser)]
 #[command(name = "bssrdf", version, about = "BSSRDF estimation from single images, as graphs of cached nodes")]
 struct Cli {
-    /// More logging (-v: debug, -vv: trace); RUST_LOG overrides.
+    /// More logging from bssrdf's own crates (-v: debug, -vv: trace); RUST_LOG, when set,
+    /// replaces this (RUST_LOG=bssrdf=trace: everything of bssrdf's, which also covers its
+    /// crates bssrdf_nodes and bssrdf_api).
     #[arg(short, long, action = clap::ArgAction::Count, global = true)]
     verbose: u8,
     #[command(subcommand)]
@@ -118,21 +120,40 @@ enum CacheAction {
     Stats,
     /// Remove least recently used entries until the cache is at most --max-size.
     Gc {
+        /// The most the cache may keep: a number and a unit, case-insensitive: kB, MB, GB, TB
+        /// are powers of 1000; KiB, MiB, GiB, TiB and K, M, G, T alone powers of 1024 (1G =
+        /// 1 GiB); B is bytes. A number without a unit is bytes and must be 0 (empty the
+        /// cache) or at least 1048576 (1 MiB): `--max-size 500` is refused, not taken as 500
+        /// bytes; write 500B for that.
         #[arg(long, value_name = "SIZE")]
         max_size: String,
+        /// Say what would be removed (entries and bytes) and remove nothing.
+        #[arg(long)]
+        dry_run: bool,
     },
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // -v and -vv raise the level of the project's crates only (the engine, whose target is
+    // `bssrdf` as is the binary's, the node kinds and their API), not of the libraries
+    // below them; RUST_LOG, when set, says everything itself.
     let level = match cli.verbose {
         0 => "warn",
         1 => "debug",
         _ => "trace",
     };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(format!("warn,bssrdf={level},bssrdf_nodes={level},bssrdf_api={level}"))
+    });
+    // Colour only for a person at a terminal: a log redirected to a file or read by another
+    // program gets no escape codes (warnings and errors are printed plain either way).
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
+        .with_target(false)
+        .init();
     match run(cli.command) {
         Ok(code) => code,
         Err(e) => {
@@ -268,8 +289,21 @@ fn run(command: Command) -> Result<ExitCode> {
                         human(s.bytes)
                     ))?;
                 }
-                CacheAction::Gc { max_size } => {
+                CacheAction::Gc { max_size, dry_run } => {
                     let max = parse_size(&max_size).map_err(|e| anyhow!("--max-size {e}"))?;
+                    if dry_run {
+                        let (would, s) = (store.gc_dry_run(max), store.stats());
+                        say(format_args!(
+                            "would remove {} entries and {} fingerprint or leftover files ({}); {} entries, {} \
+                             would be left; nothing removed (--dry-run)\n",
+                            would.entries,
+                            would.other_files,
+                            human(would.bytes),
+                            s.entries.saturating_sub(would.entries),
+                            human(s.bytes.saturating_sub(would.bytes))
+                        ))?;
+                        return Ok(ExitCode::SUCCESS);
+                    }
                     let removed = store.gc(max);
                     let s = store.stats();
                     say(format_args!(

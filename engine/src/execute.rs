@@ -308,11 +308,14 @@ impl<'a> Coordinator<'a> {
         let Some(inputs) = self.inputs_of(i) else { return };
         let (key, print) = node_key(self.plan, i, &self.statics[i], inputs, &self.keys);
         let key = self.recipe.as_ref().map_or(key, |recipe| recipe[i]);
+        let node = &self.plan.nodes[i];
+        tracing::trace!("node `{}` ({}): key {} from {:?}", node.id, node.kind.kind(), key.hex(), print.inputs);
         self.keys[i] = Some(key);
         self.prints[i] = Some(print);
         let Some(store) = self.store else { return self.must_run(i, scope, tx) };
         match store.meta(&key) {
             Ok(meta) => {
+                tracing::trace!("node `{}`: cache hit, key {}", self.plan.nodes[i].id, key.hex());
                 self.state[i] = State::Cached;
                 self.learn(i, meta, scope, tx);
                 if self.wanted[i] || self.targets.contains(&i) {
@@ -320,6 +323,7 @@ impl<'a> Coordinator<'a> {
                 }
             }
             Err(miss) => {
+                tracing::trace!("node `{}`: cache miss ({miss:?}), key {}; it runs", self.plan.nodes[i].id, key.hex());
                 self.note_miss(i, &miss);
                 self.must_run(i, scope, tx)
             }
@@ -384,6 +388,7 @@ impl<'a> Coordinator<'a> {
         self.state[i] = State::Loading;
         let store = self.store.expect("only cached nodes are loaded");
         let key = self.keys[i].expect("a cached node is keyed");
+        tracing::trace!("node `{}`: loading its values from the cache, key {}", self.plan.nodes[i].id, key.hex());
         let tx = tx.clone();
         self.in_flight += 1;
         scope.spawn(move |_| {
@@ -422,6 +427,7 @@ impl<'a> Coordinator<'a> {
             Vec::new()
         };
         self.state[i] = State::Running;
+        tracing::trace!("node `{}`: its inputs are here; starting it", node.id);
         self.events.push(Event::Started(node.id.clone()));
         if let Some(bar) = &self.overall {
             bar.inc_length(1);
@@ -433,8 +439,7 @@ impl<'a> Coordinator<'a> {
             bar.enable_steady_tick(std::time::Duration::from_millis(120));
             bar
         });
-        let (store, key, print, graph) =
-            (self.store, self.keys[i].expect("keyed"), self.prints[i].clone(), &self.plan.graph_path);
+        let (store, key, print) = (self.store, self.keys[i].expect("keyed"), self.prints[i].clone());
         let tx = tx.clone();
         self.in_flight += 1;
         scope.spawn(move |_| {
@@ -482,13 +487,18 @@ impl<'a> Coordinator<'a> {
                 };
                 let meta = Meta { digests, warnings: own.clone(), seconds };
                 if let Some(store) = store {
-                    if let Err(e) = store.put(&key, &outputs, &meta) {
-                        let msg = format!("node {label}: could not write its cache entry: {e}");
-                        tracing::debug!("{msg}");
-                        cache_warning = Some(msg);
-                    }
-                    if let Some(print) = &print {
-                        let _ = store.save_fingerprint(graph, &node.id, print);
+                    // The entry, then what its key was made of (for `explain`).
+                    match store.put(&key, &outputs, &meta) {
+                        Err(e) => {
+                            let msg = format!("node {label}: could not write its cache entry: {e}");
+                            tracing::debug!("{msg}");
+                            cache_warning = Some(msg);
+                        }
+                        Ok(()) => {
+                            if let Some(print) = &print {
+                                let _ = store.save_fingerprint(&key, print);
+                            }
+                        }
                     }
                 }
                 tracing::debug!("ran {label} in {seconds:.3} s");

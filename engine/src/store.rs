@@ -7,8 +7,11 @@
 //!   (postcard): the digest of each output value by port, **the node's warnings**, which
 //!   are part of its result, and the seconds its run took; the scheduler reads it alone, without the values, to key the
 //!   nodes downstream and to list the warnings. Then the payload: the output values.
-//! - `fingerprints/<graph hash>/<node id>.json`: what each node's key was made of at its
-//!   last run, so `explain` can say why a node is dirty.
+//! - `fingerprints/ab/abcdef....json`: what the key of the entry of that name was made of
+//!   (kind, version, parameters, the digests of the values read), so `explain` can say how a
+//!   node's would-be key differs from the entries the cache holds. A fingerprint lives and
+//!   goes with its entry: gc removes the two together, and first a fingerprint whose entry is
+//!   gone (or one of the layout before, `fingerprints/<graph hash>/<node id>.json`).
 //!
 //! The entry format is versioned in the header, not in the key (a key names a computation,
 //! see [`crate::key`]): the magic is `BSSRDFC5` for the current format; `BSSRDFC1` entries
@@ -24,7 +27,7 @@
 //! missing, so the caller recomputes it. Reads refresh the entry's modification time, which
 //! `gc` uses as last-use time. `stats` and `gc` cover every file the store writes: entries,
 //! fingerprints, and temporary files a killed writer left (older than ten minutes; they go
-//! first).
+//! first, with the fingerprints of no entry).
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -226,87 +229,172 @@ impl Store {
         write_atomic(&self.entry_path(key), &bytes)
     }
 
-    fn fingerprint_path(&self, graph: &Path, node_id: &str) -> PathBuf {
-        let graph_key = blake3::hash(graph.to_string_lossy().as_bytes()).to_hex();
-        self.root.join("fingerprints").join(&graph_key[..16]).join(format!("{node_id}.json"))
+    fn fingerprint_path(&self, key: &Key) -> PathBuf {
+        let hex = key.hex();
+        self.root.join("fingerprints").join(&hex[..2]).join(format!("{hex}.json"))
     }
 
-    pub fn save_fingerprint(&self, graph: &Path, node_id: &str, print: &Fingerprint) -> std::io::Result<()> {
+    /// Keep what the key of the entry `key` was made of, beside it (written after the entry:
+    /// see [`Store::gc`]).
+    pub fn save_fingerprint(&self, key: &Key, print: &Fingerprint) -> std::io::Result<()> {
         let bytes = serde_json::to_vec_pretty(print).map_err(std::io::Error::other)?;
-        write_atomic(&self.fingerprint_path(graph, node_id), &bytes)
+        write_atomic(&self.fingerprint_path(key), &bytes)
     }
 
-    pub fn load_fingerprint(&self, graph: &Path, node_id: &str) -> Option<Fingerprint> {
-        let bytes = fs::read(self.fingerprint_path(graph, node_id)).ok()?;
-        serde_json::from_slice(&bytes).ok()
-    }
-
-    /// Every file the store wrote, with whether it is an entry, its size and its last use
-    /// (modification time; leftover temporary files count as unused since the epoch, so gc
-    /// removes them first). Temporary files younger than [`TEMP_GRACE`] are left out.
-    fn files(&self) -> Vec<(PathBuf, bool, u64, SystemTime)> {
-        let mut out = Vec::new();
-        let now = SystemTime::now();
-        for (top, is_entry) in [("objects", true), ("fingerprints", false)] {
-            let Ok(dirs) = fs::read_dir(self.root.join(top)) else { continue };
-            for dir in dirs.flatten() {
-                let Ok(files) = fs::read_dir(dir.path()) else { continue };
-                for f in files.flatten() {
-                    let Ok(meta) = f.metadata() else { continue };
-                    if !meta.is_file() {
-                        continue;
-                    }
-                    let modified = meta.modified().unwrap_or(SystemTime::UNIX_EPOCH);
-                    if f.file_name().to_string_lossy().starts_with('.') {
-                        let age = now.duration_since(modified).unwrap_or_default();
-                        if age >= TEMP_GRACE {
-                            out.push((f.path(), false, meta.len(), SystemTime::UNIX_EPOCH));
-                        }
-                        continue;
-                    }
-                    out.push((f.path(), is_entry, meta.len(), modified));
+    /// The fingerprints of the current-format entries the store holds, one per entry, in
+    /// the order of their keys. An entry written without one (by a run killed between the
+    /// two writes) is not here.
+    pub fn fingerprints(&self) -> Vec<Fingerprint> {
+        let mut prints = BTreeMap::new();
+        for (path, _, _) in listing(&self.root.join("fingerprints")) {
+            if path.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.')) {
+                continue;
+            }
+            let Some(print) = fs::read(&path).ok().and_then(|b| serde_json::from_slice::<Fingerprint>(&b).ok()) else {
+                continue;
+            };
+            match Key::from_hex(&print.key) {
+                Some(key) if self.contains(&key) => {
+                    prints.insert(key, print);
                 }
+                _ => {}
             }
         }
-        out
+        prints.into_values().collect()
+    }
+
+    /// What gc may remove, each as a whole: an entry with its fingerprint, or a file that
+    /// belongs to no entry (a leftover temporary file, a fingerprint whose entry is gone),
+    /// whose last use counts as the epoch, so it goes first. Temporary files younger than
+    /// [`TEMP_GRACE`] are left out.
+    ///
+    /// Fingerprints are listed before the entries, and a run writes an entry before its
+    /// fingerprint, so a fingerprint listed has its entry listed too: one written meanwhile
+    /// is not taken for a fingerprint without an entry.
+    fn units(&self) -> Vec<Unit> {
+        let now = SystemTime::now();
+        let prints = listing(&self.root.join("fingerprints"));
+        let mut loose = Vec::new();
+        let mut entries = BTreeMap::new();
+        for (path, size, modified) in listing(&self.root.join("objects")) {
+            let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            if name.starts_with('.') {
+                if !young(modified, now) {
+                    loose.push(Unit::loose(path, size));
+                }
+            } else {
+                let stats = Stats { entries: 1, other_files: 0, bytes: size };
+                entries.insert(name, Unit { paths: vec![path], stats, last_use: modified });
+            }
+        }
+        for (path, size, modified) in prints {
+            let name = path.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            match name.strip_suffix(".json").and_then(|entry| entries.get_mut(entry)) {
+                Some(unit) => {
+                    unit.paths.push(path);
+                    unit.stats.add_all(&Stats::other(size));
+                }
+                None if name.starts_with('.') && young(modified, now) => {}
+                None => loose.push(Unit::loose(path, size)),
+            }
+        }
+        loose.extend(entries.into_values());
+        loose
     }
 
     pub fn stats(&self) -> Stats {
         let mut stats = Stats::default();
-        for (_, is_entry, size, _) in self.files() {
-            stats.add(is_entry, size);
+        for unit in self.units() {
+            stats.add_all(&unit.stats);
         }
         stats
     }
 
-    /// Remove least recently used files (entries and fingerprints alike, leftover temporary
-    /// files first) until the total size is at most `max_bytes`. Returns what was removed.
+    /// Remove least recently used entries, each with its fingerprint (leftover temporary
+    /// files and fingerprints of no entry first), until the total size is at most
+    /// `max_bytes`. Returns what was removed.
     pub fn gc(&self, max_bytes: u64) -> Stats {
-        let mut files = self.files();
-        files.sort_by_key(|f| f.3);
-        let mut total: u64 = files.iter().map(|f| f.2).sum();
+        self.collect(max_bytes, true)
+    }
+
+    /// What [`Store::gc`] would remove, removing nothing.
+    pub fn gc_dry_run(&self, max_bytes: u64) -> Stats {
+        self.collect(max_bytes, false)
+    }
+
+    fn collect(&self, max_bytes: u64, remove: bool) -> Stats {
+        let mut units = self.units();
+        units.sort_by_key(|u| u.last_use);
+        let mut total: u64 = units.iter().map(|u| u.stats.bytes).sum();
         let mut removed = Stats::default();
-        for (path, is_entry, size, _) in files {
+        for unit in units {
             if total <= max_bytes {
                 break;
             }
-            if fs::remove_file(&path).is_ok() {
-                total -= size;
-                removed.add(is_entry, size);
+            if remove {
+                // The entry first: while it stays, so does its fingerprint.
+                let (first, rest) = unit.paths.split_first().expect("a unit has a file");
+                if fs::remove_file(first).is_err() {
+                    continue;
+                }
+                for p in rest {
+                    let _ = fs::remove_file(p);
+                }
             }
+            total -= unit.stats.bytes;
+            removed.add_all(&unit.stats);
         }
         removed
     }
 }
 
-impl Stats {
-    fn add(&mut self, is_entry: bool, size: u64) {
-        if is_entry {
-            self.entries += 1;
-        } else {
-            self.other_files += 1;
+/// Files gc removes together (see [`Store::units`]): an entry and its fingerprint, or one
+/// file that belongs to no entry.
+struct Unit {
+    paths: Vec<PathBuf>,
+    stats: Stats,
+    last_use: SystemTime,
+}
+
+impl Unit {
+    /// A file of no entry: unused since the epoch, so gc takes it first.
+    fn loose(path: PathBuf, size: u64) -> Unit {
+        Unit { paths: vec![path], stats: Stats::other(size), last_use: SystemTime::UNIX_EPOCH }
+    }
+}
+
+/// Whether a temporary file modified at `modified` may be a write in progress.
+fn young(modified: SystemTime, now: SystemTime) -> bool {
+    now.duration_since(modified).unwrap_or_default() < TEMP_GRACE
+}
+
+/// The regular files two levels under `top` (`top/shard/file`): path, size, modification time.
+fn listing(top: &Path) -> Vec<(PathBuf, u64, SystemTime)> {
+    let mut out = Vec::new();
+    let Ok(dirs) = fs::read_dir(top) else { return out };
+    for dir in dirs.flatten() {
+        let Ok(files) = fs::read_dir(dir.path()) else { continue };
+        for f in files.flatten() {
+            let Ok(meta) = f.metadata() else { continue };
+            if meta.is_file() {
+                out.push((f.path(), meta.len(), meta.modified().unwrap_or(SystemTime::UNIX_EPOCH)));
+            }
         }
-        self.bytes += size;
+    }
+    out.sort();
+    out
+}
+
+impl Stats {
+    /// One file that is not an entry.
+    fn other(bytes: u64) -> Stats {
+        Stats { entries: 0, other_files: 1, bytes }
+    }
+
+    fn add_all(&mut self, other: &Stats) {
+        self.entries += other.entries;
+        self.other_files += other.other_files;
+        self.bytes += other.bytes;
     }
 }
 
@@ -380,19 +468,81 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     result
 }
 
-/// Parse sizes like `1G`, `500M`, `64K`, `1000`.
+/// The smallest size `parse_size` takes without a unit (other than 0): a plain number is
+/// bytes, and a few hundred bytes would empty any cache; `500` meant as 500 MB must not.
+pub const SMALLEST_BARE_SIZE: u64 = 1 << 20;
+
+/// Parse a size: a number, then a unit, case-insensitive: `B`; `kB`, `MB`, `GB`, `TB`
+/// (powers of 1000); `KiB`, `MiB`, `GiB`, `TiB` and `K`, `M`, `G`, `T` alone (powers of
+/// 1024). A number without a unit is bytes, and must be 0 or at least
+/// [`SMALLEST_BARE_SIZE`]; a smaller number of bytes is written with `B` (`500B`).
 pub fn parse_size(text: &str) -> Result<u64, String> {
     let t = text.trim();
-    let (num, mult) = match t.chars().last().map(|c| c.to_ascii_uppercase()) {
-        Some('K') => (&t[..t.len() - 1], 1u64 << 10),
-        Some('M') => (&t[..t.len() - 1], 1 << 20),
-        Some('G') => (&t[..t.len() - 1], 1 << 30),
-        Some('T') => (&t[..t.len() - 1], 1 << 40),
-        _ => (t, 1),
+    let split = t.find(|c: char| !(c.is_ascii_digit() || c == '.')).unwrap_or(t.len());
+    let (num, unit) = (&t[..split], t[split..].trim());
+    let bad = || format!("`{text}` is not a size like 100MB, 1G, 500k, 2GiB or 1048576 (bytes)");
+    let value: f64 = num.parse().map_err(|_| bad())?;
+    let unit = unit.to_ascii_lowercase();
+    let mult: u64 = match unit.as_str() {
+        "" | "b" => 1,
+        "k" | "ki" | "kib" => 1 << 10,
+        "m" | "mi" | "mib" => 1 << 20,
+        "g" | "gi" | "gib" => 1 << 30,
+        "t" | "ti" | "tib" => 1 << 40,
+        "kb" => 1_000,
+        "mb" => 1_000_000,
+        "gb" => 1_000_000_000,
+        "tb" => 1_000_000_000_000,
+        _ => return Err(bad()),
     };
-    let value: f64 = num.trim().parse().map_err(|_| format!("`{text}` is not a size like 1G, 500M or 64K"))?;
-    if value < 0.0 {
-        return Err(format!("`{text}`: a size cannot be negative"));
+    let bytes = value * mult as f64;
+    if !bytes.is_finite() || bytes >= u64::MAX as f64 {
+        return Err(bad());
     }
-    Ok((value * mult as f64) as u64)
+    let bytes = bytes as u64;
+    if unit.is_empty() && bytes != 0 && bytes < SMALLEST_BARE_SIZE {
+        return Err(format!(
+            "`{text}` has no unit, so it is {bytes} bytes, which would empty the cache: write a unit \
+             ({num}M, {num}MB, {num}G), `{num}B` if you mean bytes, or 0 to empty the cache"
+        ));
+    }
+    Ok(bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_size;
+
+    #[test]
+    fn sizes_take_decimal_and_binary_units_in_any_case() {
+        for (text, bytes) in [
+            ("100MB", 100_000_000),
+            ("100mb", 100_000_000),
+            ("1G", 1 << 30),
+            ("1g", 1 << 30),
+            ("1GB", 1_000_000_000),
+            ("500k", 500 << 10),
+            ("500kB", 500_000),
+            ("2GiB", 2 << 30),
+            ("2 gib", 2 << 30),
+            ("1.5M", 3 << 19),
+            ("1048576", 1 << 20),
+            ("5000000", 5_000_000),
+            ("0", 0),
+            ("500B", 500),
+            ("1T", 1 << 40),
+        ] {
+            assert_eq!(parse_size(text), Ok(bytes), "{text}");
+        }
+    }
+
+    #[test]
+    fn a_small_number_without_a_unit_is_refused_and_nonsense_named() {
+        let e = parse_size("500").unwrap_err();
+        assert!(e.contains("`500` has no unit") && e.contains("500M") && e.contains("500B"), "{e}");
+        for bad in ["lots", "-1G", "1X", "G", "", "1.2.3M", "1e999G"] {
+            let e = parse_size(bad).unwrap_err();
+            assert!(e.contains(&format!("`{bad}`")), "{bad}: {e}");
+        }
+    }
 }

@@ -88,9 +88,100 @@ fn check_reports_every_problem_with_file_line_and_column_and_fails() {
         text.contains("bad.ron:2:21: error: node `capture`: unknown kind `load_captur` (did you mean `load_capture`?)"),
         "{text}"
     );
-    assert!(text.contains("bad.ron:3:62: error: node `basis`: parameter `count`: expected int"), "{text}");
+    assert!(
+        text.contains("bad.ron:3:62: error: node `basis`: parameter `count`: expected an int, found string \"many\""),
+        "{text}"
+    );
     assert!(text.contains("required input `surface`"), "{text}");
     assert!(bssrdf(&["check", "graphs/controlled.ron"], &repo()).status.success());
+}
+
+#[test]
+fn a_set_value_of_the_wrong_type_is_quoted_with_the_type_expected() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("o");
+    let args = ["run", "graphs/controlled.ron", "--no-cache", "--set", "basis.count=abc", "--out"];
+    let o = bssrdf(&[&args[..], &[out.to_str().unwrap()]].concat(), &repo());
+    assert!(!o.status.success());
+    let text = stderr(&o);
+    assert!(text.contains("parameter `count` (from --set basis.count=abc): expected an int, got `abc`"), "{text}");
+    // Valid RON of another type is quoted as given too.
+    let o = bssrdf(&["check", "graphs/controlled.ron", "--set", "basis.count=2.5"], &repo());
+    assert!(stderr(&o).contains("(from --set basis.count=2.5): expected an int, got `2.5`"), "{}", stderr(&o));
+}
+
+/// Run the binary with its stderr going to a file, as a log redirected by a user is: what
+/// the file holds.
+fn stderr_to_file(args: &[&str], cwd: &Path, env: &[(&str, &str)]) -> String {
+    let file = cwd.join(format!("stderr-{}.txt", std::time::SystemTime::UNIX_EPOCH.elapsed().unwrap().as_nanos()));
+    let status = Command::new(env!("CARGO_BIN_EXE_bssrdf"))
+        .args(args)
+        .current_dir(cwd)
+        .env_remove("RUST_LOG")
+        .envs(env.iter().copied())
+        .stderr(std::fs::File::create(&file).unwrap())
+        .stdout(std::process::Stdio::null())
+        .status()
+        .expect("the binary runs");
+    let text = std::fs::read_to_string(&file).unwrap();
+    assert!(status.success(), "{args:?}: {text}");
+    text
+}
+
+/// A material in object widths, sized without a width: `size` warns.
+const WARNING_GRAPH: &str = r#"(nodes: [
+    (id: "material", kind: "dipole_profile", params: (unit: "object_width")),
+    (id: "size", kind: "profile_to_mm", params: (mm_per_unit: 0.0), inputs: (profile: "material.profile")),
+    (id: "save", kind: "save_profile", inputs: (profile: "size.profile")),
+])"#;
+
+/// Two quick nodes of the pipeline: a measured material, saved.
+const SMALL_GRAPH: &str = r#"(nodes: [
+    (id: "material", kind: "dipole_profile", params: (material: "marble")),
+    (id: "save", kind: "save_json", params: (file: "marble.json"), inputs: (record: "material.record")),
+])"#;
+
+/// `text` written to `dir/name`.
+fn graph_file(dir: &Path, name: &str, text: &str) -> PathBuf {
+    let graph = dir.join(name);
+    std::fs::write(&graph, text).unwrap();
+    graph
+}
+
+#[test]
+fn logs_warnings_and_errors_redirected_to_a_file_have_no_colour_codes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let graph = graph_file(tmp.path(), "w.ron", WARNING_GRAPH);
+    let graph = graph.to_str().unwrap();
+    let run = ["run", graph, "--no-cache", "--out", "o"];
+    let warned = stderr_to_file(&run, tmp.path(), &[]);
+    assert!(warned.contains("warning: [size] the object's width is not known"), "{warned}");
+    let logged = stderr_to_file(&[&["-v"][..], &run].concat(), tmp.path(), &[]);
+    assert!(logged.contains("DEBUG") && logged.contains("warning: [size]"), "{logged}");
+    let failed = bssrdf(&["check", graph, "--set", "size.mm_per_unit=wide"], tmp.path());
+    assert!(!failed.status.success() && stderr(&failed).contains("error"), "{}", stderr(&failed));
+    for text in [&warned, &logged, &stderr(&failed)] {
+        assert!(!text.contains("\x1b["), "an escape code in\n{text}");
+    }
+}
+
+#[test]
+fn two_v_and_rust_log_give_trace_lines_of_the_engine_and_one_v_does_not() {
+    let tmp = tempfile::tempdir().unwrap();
+    let graph = graph_file(tmp.path(), "g.ron", SMALL_GRAPH);
+    let run = |flags: &[&str], env: &[(&str, &str)]| {
+        let args = ["run", graph.to_str().unwrap(), "--out", "o"];
+        stderr_to_file(&[&args[..], flags].concat(), tmp.path(), env)
+    };
+    let trace = run(&["-vv", "--cache-dir", "c"], &[]);
+    assert!(trace.lines().any(|l| l.contains(" TRACE ") && l.contains("key")), "{trace}");
+    assert!(trace.contains("cache miss") && trace.contains(" DEBUG "), "{trace}");
+    let again = run(&["--cache-dir", "c"], &[("RUST_LOG", "bssrdf=trace")]);
+    assert!(again.lines().any(|l| l.contains(" TRACE ") && l.contains("cache hit")), "{again}");
+    // Nodes that run log at debug level.
+    let debug = run(&["-v", "--no-cache"], &[]);
+    assert!(debug.contains(" DEBUG ") && !debug.contains(" TRACE "), "{debug}");
+    assert!(!run(&["--no-cache"], &[]).contains(" DEBUG "));
 }
 
 #[test]
@@ -210,6 +301,39 @@ fn the_catalogue_lists_every_kind_with_ports_and_defaults() {
 }
 
 #[test]
+fn the_json_catalogue_gives_every_default_in_its_own_type() {
+    let o = bssrdf(&["nodes", "--json"], &repo());
+    let all: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let mut seen = std::collections::BTreeSet::new();
+    for kind in all.as_array().unwrap() {
+        for p in kind["params"].as_array().unwrap() {
+            let (ty, default) = (p["type"].as_str().unwrap(), &p["default"]);
+            let numbers =
+                |n: usize| default.as_array().is_some_and(|a| a.iter().all(|x| x.is_number()) && a.len() >= n);
+            let ok = match ty {
+                "int" => default.is_i64() || default.is_u64(),
+                "float" => default.is_number(),
+                "bool" => default.is_boolean(),
+                "string" | "path" | "folder" => default.is_string(),
+                "(x, y, z)" => numbers(3) && default.as_array().unwrap().len() == 3,
+                "[float, ...]" => numbers(0),
+                _ if ty.starts_with("one of ") => default.is_string(),
+                _ => panic!("a parameter type the test does not know: {ty}"),
+            };
+            assert!(ok, "{}.{}: {ty} with default {default}", kind["kind"], p["name"]);
+            seen.insert(ty.split(' ').next().unwrap().to_string());
+        }
+    }
+    for ty in ["int", "float", "bool", "string", "path", "one", "(x,", "[float,"] {
+        assert!(seen.contains(ty), "no parameter of type {ty}: {seen:?}");
+    }
+    let one = bssrdf(&["nodes", "qmr_solve", "--json"], &repo());
+    let qmr: serde_json::Value = serde_json::from_slice(&one.stdout).unwrap();
+    let tolerance = qmr["params"].as_array().unwrap().iter().find(|p| p["name"] == "tolerance").unwrap();
+    assert!(tolerance["default"].is_f64(), "{tolerance}");
+}
+
+#[test]
 fn dot_draws_every_edge() {
     let o = bssrdf(&["dot", "graphs/controlled.ron"], &repo());
     let text = String::from_utf8_lossy(&o.stdout);
@@ -217,6 +341,13 @@ fn dot_draws_every_edge() {
         text.starts_with("digraph") && text.contains("\"basis\" -> \"solve\" [label=\"system -> system\""),
         "{text}"
     );
+}
+
+#[test]
+fn the_readme_says_what_renders_the_output_of_dot() {
+    let readme = std::fs::read_to_string(repo().join("README.md")).unwrap();
+    let row = readme.lines().find(|l| l.starts_with("| `bssrdf dot")).expect("the command table has `bssrdf dot`");
+    assert!(row.contains("Graphviz's `dot`") && row.contains("package `graphviz`"), "{row}");
 }
 
 #[test]
@@ -236,6 +367,44 @@ fn cache_stats_and_gc_report_sizes() {
     assert!(!bssrdf(&["cache", "gc", "--max-size", "lots", "--cache-dir", cache.to_str().unwrap()], &repo())
         .status
         .success());
+}
+
+/// [`SMALL_GRAPH`] run once into the cache folder `dir/c`.
+fn small_cache(dir: &Path) -> PathBuf {
+    let graph = graph_file(dir, "g.ron", SMALL_GRAPH);
+    let o = bssrdf(&["run", graph.to_str().unwrap(), "--out", "o", "--cache-dir", "c"], dir);
+    assert!(o.status.success(), "{}", stderr(&o));
+    dir.join("c")
+}
+
+#[test]
+fn gc_takes_sizes_with_units_refuses_a_small_bare_number_and_can_dry_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cache = small_cache(tmp.path());
+    let c = cache.to_str().unwrap();
+    let gc = |args: &[&str]| bssrdf(&[&["cache", "gc", "--cache-dir", c][..], args].concat(), tmp.path());
+    let stdout = |o: &Output| String::from_utf8_lossy(&o.stdout).into_owned();
+    let entries = || {
+        let o = bssrdf(&["cache", "stats", "--cache-dir", c], tmp.path());
+        stdout(&o).split(": ").nth(1).unwrap().split(' ').next().unwrap().parse::<u64>().unwrap()
+    };
+    assert_eq!(entries(), 2);
+    // 500 bytes would empty the cache: a bare number that small is refused, nothing removed.
+    let o = gc(&["--max-size", "500"]);
+    assert!(!o.status.success() && stderr(&o).contains("`500` has no unit"), "{}", stderr(&o));
+    assert_eq!(entries(), 2);
+    for size in ["1G", "100MB", "500k", "2GiB", "1048576", "64KIB"] {
+        let o = gc(&["--max-size", size]);
+        assert!(o.status.success() && stdout(&o).starts_with("removed 0 entries"), "{size}: {}", stderr(&o));
+    }
+    let o = gc(&["--max-size", "0", "--dry-run"]);
+    assert!(o.status.success() && stdout(&o).starts_with("would remove 2 entries"), "{}", stdout(&o));
+    assert!(stdout(&o).contains("nothing removed"), "{}", stdout(&o));
+    assert_eq!(entries(), 2, "--dry-run removed entries");
+    let o = gc(&["--max-size", "0"]);
+    assert!(stdout(&o).contains("removed 2 entries") && stdout(&o).contains("0 entries, 0 B left"), "{}", stdout(&o));
+    let help = stdout(&bssrdf(&["cache", "gc", "--help"], tmp.path()));
+    assert!(help.contains("powers of 1024") && help.contains("--dry-run") && help.contains("1 MiB"), "{help}");
 }
 
 #[test]
@@ -301,15 +470,7 @@ fn a_file_the_capture_does_not_read_reruns_nothing_and_one_it_reads_reruns_its_r
 #[test]
 fn cache_commands_find_the_cache_run_used_and_never_make_one() {
     let tmp = tempfile::tempdir().unwrap();
-    let graph = tmp.path().join("g.ron");
-    std::fs::write(
-        &graph,
-        r#"(nodes: [
-            (id: "material", kind: "dipole_profile", params: (material: "marble")),
-            (id: "save", kind: "save_json", params: (file: "marble.json"), inputs: (record: "material.record")),
-        ])"#,
-    )
-    .unwrap();
+    let graph = graph_file(tmp.path(), "g.ron", SMALL_GRAPH);
     let (g, out) = (graph.to_str().unwrap(), tmp.path().join("o"));
     assert!(bssrdf(&["run", g, "--out", out.to_str().unwrap()], tmp.path()).status.success());
     // From another folder, the graph names the cache `run` used (beside it).
