@@ -8,6 +8,7 @@ mod common;
 
 use bssrdf_api::Value;
 use bssrdf_nodes::assemble::irradiance_maps::IrradianceMaps;
+use bssrdf_nodes::assemble::legendre_basis::LegendreBasis;
 use bssrdf_nodes::assemble::piecewise_constant_basis::PiecewiseConstantBasis;
 use bssrdf_nodes::pairs::{LitPoints, Sources, WeightBasis};
 use bssrdf_nodes::render::analytic_surface::AnalyticSurface;
@@ -52,6 +53,11 @@ fn bench(c: &mut Criterion) {
             b.iter(|| run(&PiecewiseConstantBasis, &[("projection", ron::Value::Bool(projection))], &assembly_inputs))
         });
     }
+    // A smooth basis at Table 1's largest size: the same histogram, then each function's
+    // tangent on every fine bin.
+    group.bench_function("legendre_30/projection", |b| {
+        b.iter(|| run(&LegendreBasis, &[("count", ron::Value::Number(30.into()))], &assembly_inputs))
+    });
     group.bench_function("render/dipole", |b| b.iter(|| run(&Render, &[], &render_inputs)));
     group.finish();
 }

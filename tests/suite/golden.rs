@@ -314,7 +314,7 @@ fn same(a: &str, b: &str) -> bool {
     }
 }
 
-/// (run/node) -> (kind, version, port summaries joined by ';').
+/// (run/node) -> (kind, version of the kind and of its upstream, port summaries joined by ';').
 type Table = BTreeMap<String, (String, u32, String)>;
 
 fn measure() -> Table {
@@ -365,10 +365,12 @@ fn measure() -> Table {
                 .filter(|t| t.index == i)
                 .map(|t| format!("{}={}", t.port, summarise(&t.value)))
                 .collect();
-            table.insert(
-                format!("{label}/{}", node.id),
-                (node.kind.kind().to_string(), node.kind.version(), ports.join(";")),
-            );
+            // The outputs are a function of this node's code and of every node's upstream, so
+            // the row is keyed by all their versions: a bump upstream asks for a re-bless
+            // here, and a change under unchanged versions is a missed bump.
+            let upstream: Vec<u32> = plan.upstream(i).into_iter().map(|j| plan.nodes[j].kind.version()).collect();
+            let lineage = bssrdf_api::compose_version(node.kind.version(), &upstream);
+            table.insert(format!("{label}/{}", node.id), (node.kind.kind().to_string(), lineage, ports.join(";")));
         }
     }
     table
@@ -401,7 +403,7 @@ fn every_kind_s_outputs_match_the_table_for_its_version() {
     assert!(missing.is_empty(), "no golden run reaches the kinds {missing:?}: add one to tests/suite/golden.rs");
 
     if std::env::var_os("BSSRDF_BLESS").is_some() {
-        let mut text = String::from("# run/node\tkind\tversion\tport=count:sum:sum|x|:sum x^2:weighted sum;...\n");
+        let mut text = String::from("# run/node\tkind\tversion of the kind and of every node upstream\tport=count:sum:sum|x|:sum x^2:weighted sum;...\n");
         for (id, (kind, version, ports)) in &measured {
             text.push_str(&format!("{id}\t{kind}\t{version}\t{ports}\n"));
         }
@@ -435,8 +437,9 @@ fn every_kind_s_outputs_match_the_table_for_its_version() {
             }
         } else if changed {
             stale.push(format!(
-                "{id}: the outputs of `{kind}` changed but its version is still {version}: bump `{kind}`'s version \
-                 (or the VERSION of the shared code it runs), then re-bless\n    now:   {ports}\n    table: {old_ports}"
+                "{id}: the outputs of `{kind}` changed but neither its version nor that of any node upstream did: bump \
+                 the version of `{kind}` (or the VERSION of the shared code it runs), or of the upstream kind that \
+                 changed, then re-bless\n    now:   {ports}\n    table: {old_ports}"
             ));
         }
     }

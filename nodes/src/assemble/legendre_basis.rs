@@ -1,50 +1,11 @@
-//! `legendre_basis`: Legendre polynomials P_h(t), t = 2r/R - 1, on [0, R], evaluated at
-//! every pair by Bonnet's recurrence.
+//! `legendre_basis`: Legendre polynomials P_h(t), t = 2r/R - 1, on [0, R]; rows from the
+//! fine distance histogram by each polynomial's tangent per bin (`assemble/system/pass.rs`).
 
-use bssrdf_api::{Basis, BasisKind, Node};
+use bssrdf_api::{BasisKind, Node};
 
-use super::system::{assembly_node_methods, LaneBasis};
-use crate::pairs::LANES;
+use super::system::assembly_node_methods;
 
 pub struct LegendreBasis;
-
-/// P_0..P_{m-1} per lane, with exactly the operations of `Basis::eval_all`.
-pub(crate) struct LegendreLanes {
-    count: usize,
-    radius: f64,
-}
-
-impl LegendreLanes {
-    pub fn new(basis: &Basis) -> Self {
-        LegendreLanes { count: basis.count, radius: basis.radius }
-    }
-}
-
-impl LaneBasis for LegendreLanes {
-    #[inline(always)]
-    fn eval(&self, r: &[f64; LANES], out: &mut [[f64; LANES]]) {
-        let mut t = [0f64; LANES];
-        for l in 0..LANES {
-            t[l] = 2.0 * r[l] / self.radius - 1.0;
-        }
-        let mut prev = [1f64; LANES];
-        let mut cur = t;
-        out[0] = [1.0; LANES];
-        if self.count > 1 {
-            out[1] = cur;
-        }
-        for k in 1..self.count.saturating_sub(1) {
-            let kf = k as f64;
-            let mut next = [0f64; LANES];
-            for l in 0..LANES {
-                next[l] = ((2.0 * kf + 1.0) * t[l] * cur[l] - kf * prev[l]) / (kf + 1.0);
-            }
-            prev = cur;
-            cur = next;
-            out[k + 1] = cur;
-        }
-    }
-}
 
 impl Node for LegendreBasis {
     fn kind(&self) -> &'static str {
@@ -53,31 +14,26 @@ impl Node for LegendreBasis {
 
     fn doc(&self) -> &'static str {
         "Assembles the linear system of Eq. 7-9 for m Legendre polynomials P_h(t), t = 2r/R - 1, on [0, R] \
-         (zero beyond R): a_ih = Ft_i/pi * sum over all object pixel pairs, front and back, of K B_h(r), every \
-         polynomial evaluated at every pair. Table 1 of the paper finds it far worse conditioned than \
+         (zero beyond R): a_ih = Ft_i/pi * sum over all object pixel pairs, front and back, of K B_h(r), \
+         every function replaced on each of the fine distance bins by its tangent at the bin's middle, which the bin's sums of K and K r give exactly (within 1e-5 of a row's largest entry for up to 30 functions). Table 1 of the paper finds it far worse conditioned than \
          piecewise-constant bins; it is here for comparison. Assumes the orthographic view, distant lights and the \
          surface's back (by default the mirrored front); `projection` adds the fine-binned pair kernel."
     }
 
     fn version(&self) -> u32 {
-        bssrdf_api::compose_version(3, &[crate::pairs::VERSION, crate::assemble::system::VERSION])
+        bssrdf_api::compose_version(4, &[crate::pairs::VERSION, crate::assemble::system::VERSION])
     }
 
-    assembly_node_methods!(BasisKind::Legendre, LegendreLanes::new);
+    assembly_node_methods!(BasisKind::Legendre);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::assemble::system::tests::{assert_lanes_equal_eval_all, assert_rows_match_brute};
-
-    #[test]
-    fn lanes_equal_eval_all_bit_for_bit() {
-        assert_lanes_equal_eval_all(BasisKind::Legendre, LegendreLanes::new);
-    }
+    use crate::assemble::system::tests::{assert_rows_match_brute, SMOOTH_ROWS};
 
     #[test]
     fn rows_match_eval_all_pair_by_pair() {
-        assert_rows_match_brute(BasisKind::Legendre, 22, &[(6, 3.1), (10, 40.0)], LegendreLanes::new, 1e-11, 1e-5);
+        assert_rows_match_brute(BasisKind::Legendre, 22, &[(6, 3.1), (10, 40.0)], SMOOTH_ROWS, SMOOTH_ROWS);
     }
 }

@@ -3,7 +3,7 @@
 
 use bssrdf_api::{BasisKind, Node};
 
-use super::system::{assembly_node_methods, NoLanes};
+use super::system::assembly_node_methods;
 
 pub struct PiecewiseConstantBasis;
 
@@ -35,7 +35,7 @@ impl Node for PiecewiseConstantBasis {
         )
     }
 
-    assembly_node_methods!(BasisKind::PiecewiseConstant, |_| NoLanes);
+    assembly_node_methods!(BasisKind::PiecewiseConstant);
 }
 
 #[cfg(test)]
@@ -53,7 +53,7 @@ mod tests {
     fn rows(s: &Surface, irr: &bssrdf_api::Irradiance, receivers: &[u32], basis: Basis, projection: bool) -> Assembled {
         let src = Sources::new(s, irr);
         let rec = Receivers::new(s, irr, receivers.to_vec());
-        assemble(s, &src, &rec, basis, projection, &NoLanes)
+        assemble(s, &src, &rec, basis, projection)
     }
 
     #[test]

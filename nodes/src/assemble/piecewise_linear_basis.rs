@@ -3,7 +3,7 @@
 
 use bssrdf_api::{BasisKind, Node};
 
-use super::system::{assembly_node_methods, NoLanes};
+use super::system::assembly_node_methods;
 
 pub struct PiecewiseLinearBasis;
 
@@ -25,7 +25,7 @@ impl Node for PiecewiseLinearBasis {
         bssrdf_api::compose_version(3, &[crate::pairs::VERSION, crate::assemble::system::VERSION])
     }
 
-    assembly_node_methods!(BasisKind::PiecewiseLinear, |_| NoLanes);
+    assembly_node_methods!(BasisKind::PiecewiseLinear);
 }
 
 #[cfg(test)]
@@ -36,6 +36,6 @@ mod tests {
     #[test]
     fn rows_match_eval_all_pair_by_pair() {
         let cases = [(9, 4.1), (1, 3.0), (2, 30.0), (25, 30.0)];
-        assert_rows_match_brute(BasisKind::PiecewiseLinear, 24, &cases, |_| NoLanes, F32_SUMS, 2e-5);
+        assert_rows_match_brute(BasisKind::PiecewiseLinear, 24, &cases, F32_SUMS, 2e-5);
     }
 }

@@ -467,7 +467,7 @@ mod tests {
 
     #[test]
     fn raw_profile_renders_to_a_times_w() {
-        use crate::assemble::system::{assemble, NoLanes};
+        use crate::assemble::system::assemble;
         let s = sphere(33, 0.3, 4.5);
         let lights = light_directions(&key_light(), "lights").unwrap();
         let irr = compute(&s, &lights, 1.3);
@@ -478,7 +478,7 @@ mod tests {
         let src = Sources::new(&s, &irr);
         let rec = Receivers::new(&s, &irr, pixels.clone());
         for projection in [false, true] {
-            let rows = assemble(&s, &src, &rec, basis, projection, &NoLanes).rows;
+            let rows = assemble(&s, &src, &rec, basis, projection).rows;
             for (i, &p) in pixels.iter().enumerate() {
                 for c in 0..3 {
                     let aw: f64 = (0..12).map(|h| rows[(i * 3 + c) * 12 + h] * w[c][h]).sum();

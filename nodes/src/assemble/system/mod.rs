@@ -18,7 +18,7 @@ use bssrdf_api::{
 use rayon::prelude::*;
 use serde::Deserialize;
 
-use crate::pairs::{check_irradiance, check_surface, mask_width_px, Receivers, Sources, LANES};
+use crate::pairs::{check_irradiance, check_surface, mask_width_px, Receivers, Sources};
 
 mod pass;
 mod projection;
@@ -88,10 +88,10 @@ pub(crate) fn outputs() -> Vec<PortSpec> {
 }
 
 /// The [`Node`](bssrdf_api::Node) methods every basis kind shares: its ports and
-/// parameters are the driver's, and it runs the driver with its kind and per-pair
-/// evaluator (a closure from the [`Basis`] to a [`LaneBasis`]). Used inside `impl Node`.
+/// parameters are the driver's, and it runs the driver with its kind. Used inside
+/// `impl Node`.
 macro_rules! assembly_node_methods {
-    ($kind:expr, $lanes:expr) => {
+    ($kind:expr) => {
         fn inputs(&self) -> Vec<bssrdf_api::PortSpec> {
             $crate::assemble::system::inputs()
         }
@@ -109,24 +109,11 @@ macro_rules! assembly_node_methods {
         }
 
         fn run(&self, ctx: &bssrdf_api::RunContext) -> Result<bssrdf_api::node::Outputs, bssrdf_api::NodeError> {
-            $crate::assemble::system::run(ctx, $kind, $lanes)
+            $crate::assemble::system::run(ctx, $kind)
         }
     };
 }
 pub(crate) use assembly_node_methods;
-
-/// Values of all m basis functions for LANES pair distances, sources in SIMD lanes.
-pub(crate) trait LaneBasis: Sync {
-    /// `r` in the surface's unit, already clamped to [0, R]; `out[h][l]` = B_h(r\[l\]).
-    fn eval(&self, r: &[f64; LANES], out: &mut [[f64; LANES]]);
-}
-
-/// Placeholder for the plans that do not evaluate functions per pair.
-pub(crate) struct NoLanes;
-
-impl LaneBasis for NoLanes {
-    fn eval(&self, _: &[f64; LANES], _: &mut [[f64; LANES]]) {}
-}
 
 /// The checked inputs of an assembly.
 pub(crate) struct Problem<'a> {
@@ -188,20 +175,15 @@ pub(crate) fn basis_radius(surface: &Surface, radius: f64) -> Result<f64, NodeEr
     }
 }
 
-/// Run an assembly node of basis `kind`, `lanes` the per-pair evaluator for smooth bases.
-pub(crate) fn run<E: LaneBasis>(
-    ctx: &RunContext,
-    kind: BasisKind,
-    lanes: impl FnOnce(&Basis) -> E,
-) -> Result<Outputs, NodeError> {
+/// Run an assembly node of basis `kind`.
+pub(crate) fn run(ctx: &RunContext, kind: BasisKind) -> Result<Outputs, NodeError> {
     let p = decode(ctx.params)?;
     let prob = problem(ctx)?;
     let radius = basis_radius(prob.surface, p.radius)?;
     let basis = Basis { kind, count: p.count, radius };
     let rec = Receivers::new(prob.surface, prob.irradiance, prob.receivers.clone());
     let src = Sources::new(prob.surface, prob.irradiance);
-    let evaluator = lanes(&basis);
-    let out = assemble(prob.surface, &src, &rec, basis, p.projection, &evaluator);
+    let out = assemble(prob.surface, &src, &rec, basis, p.projection);
     Ok(Outputs::from([("system".to_string(), Value::System(system(&prob, basis, out)))]))
 }
 
@@ -243,6 +225,10 @@ pub(crate) mod tests {
 
     /// Relative agreement of histogram sums (added in f32) with f64 references.
     pub const F32_SUMS: f64 = 2e-6;
+
+    /// Agreement of a smooth basis's rows, from each function's tangent on every fine bin,
+    /// with the sum of the function over the bin's pairs, relative to the row's size.
+    pub const SMOOTH_ROWS: f64 = 1e-5;
 
     /// Rows by brute force in f64 with `Basis::eval_all`, for a small surface.
     pub fn brute_rows(
@@ -318,51 +304,40 @@ pub(crate) mod tests {
         }
     }
 
-    /// Per-lane values of `new(basis)` equal `Basis::eval_all` bit for bit, for several m.
-    pub fn assert_lanes_equal_eval_all<E: LaneBasis>(kind: BasisKind, new: impl Fn(&Basis) -> E) {
-        for m in [1, 2, 3, 20] {
-            let basis = Basis { kind, count: m, radius: 3.7 };
-            let r: [f64; LANES] = std::array::from_fn(|l| l as f64 * 3.7 / 15.0);
-            let mut out = vec![[0.0; LANES]; m];
-            new(&basis).eval(&r, &mut out);
-            let mut want = vec![0.0; m];
-            for l in 0..LANES {
-                basis.eval_all(r[l], &mut want);
-                for h in 0..m {
-                    assert_eq!(out[h][l], want[h], "m {m} h {h} r {}", r[l]);
-                }
-            }
-        }
-    }
-
     /// Rows assembled with and without the projection match the brute-force rows on an
     /// `n`-pixel bumpy patch, for each (m, R) of `cases`: to `tol_same` with the kernel's f32
     /// distances, and, where R > 20 (no pair near the support's edge), to `tol_f64` with f64
     /// distances.
-    pub fn assert_rows_match_brute<E: LaneBasis>(
-        kind: BasisKind,
-        n: usize,
-        cases: &[(usize, f64)],
-        new: impl Fn(&Basis) -> E,
-        tol_same: f64,
-        tol_f64: f64,
-    ) {
+    pub fn assert_rows_match_brute(kind: BasisKind, n: usize, cases: &[(usize, f64)], tol_same: f64, tol_f64: f64) {
         let (s, irr, receivers) = small_problem(n);
         let src = Sources::new(&s, &irr);
         let rec = Receivers::new(&s, &irr, receivers.clone());
         for &(m, radius) in cases {
             let basis = Basis { kind, count: m, radius };
-            let lanes = new(&basis);
             let same = brute_rows(&s, &irr, &receivers, &basis, true);
             let exact = (radius > 20.0).then(|| brute_rows(&s, &irr, &receivers, &basis, false));
             for projection in [false, true] {
-                let out = assemble(&s, &src, &rec, basis, projection, &lanes);
+                let out = assemble(&s, &src, &rec, basis, projection);
                 assert_eq!(out.projection.is_some(), projection);
                 assert_rows_match(&out.rows, &same, m, tol_same);
                 if let Some(exact) = &exact {
                     assert_rows_match(&out.rows, exact, m, tol_f64);
                 }
             }
+        }
+    }
+
+    /// The smooth bases at their largest size in Table 1 (30 functions over the object's
+    /// width) agree with the brute-force sums to [`SMOOTH_ROWS`].
+    #[test]
+    fn smooth_rows_of_thirty_functions_match_the_pair_sums() {
+        let (s, irr, receivers) = small_problem(48);
+        let src = Sources::new(&s, &irr);
+        let rec = Receivers::new(&s, &irr, receivers.clone());
+        for kind in [BasisKind::Gaussian, BasisKind::Hermite, BasisKind::Legendre] {
+            let basis = Basis { kind, count: 30, radius: 48.0 * s.pixel_size };
+            let brute = brute_rows(&s, &irr, &receivers, &basis, true);
+            assert_rows_match(&assemble(&s, &src, &rec, basis, false).rows, &brute, 30, SMOOTH_ROWS);
         }
     }
 }

@@ -2,13 +2,19 @@
 //! per-receiver fine histograms it reads.
 //!
 //! Row i of channel c is a_ih = Ft_i/pi * sum_j (K_j B_h(r_ij) + Kb_j B_h(rb_ij)) (Eq. 7).
-//! How the pair sum is formed depends on the basis:
-//! - piecewise constant and piecewise linear: a histogram of K and K r over bins that
-//!   refine the basis cells and, with projection, fine log-spaced distance bins
-//!   ([`MomentScatter`]). Rows follow exactly: a bin lies in one cell, where an indicator is
-//!   constant and a hat function linear in r, so sum K B_h = alpha S0 + beta S1;
-//! - gaussian, Hermite and Legendre: every function evaluated at every pair, sources in
-//!   SIMD lanes ([`LaneBasis`]), plus the histogram when a projection is wanted.
+//! Every basis is formed from one histogram of K and K r over distance bins
+//! ([`MomentScatter`]), S0 and S1 per bin:
+//! - piecewise constant and piecewise linear: bins that refine the basis cells and, with
+//!   projection, fine log-spaced distance bins. Rows follow exactly: a bin lies in one cell,
+//!   where an indicator is constant and a hat function linear in r, so
+//!   sum K B_h = alpha S0 + beta S1;
+//! - gaussian, Hermite and Legendre: always the fine log-spaced bins, refined further by
+//!   [`SMOOTH_CELLS`] uniform cells over [0, R]. Each function is replaced on a bin by its
+//!   tangent at the bin's middle c, B_h(c) + B_h'(c) (r - c), which the two sums give
+//!   exactly: sum K B_h = (B_h(c) - c B_h'(c)) S0 + B_h'(c) S1 ([`SmoothTable`]). What is
+//!   left is B_h'' (r - c)^2 / 2 per pair, under 1e-4 of a row for the bases' sizes up to
+//!   30 (see the tests), at a small fraction of the cost of evaluating m functions at every
+//!   pair.
 //!
 //! The histogram adds the weights of the channels of a [`WeightBasis`] (one for a single
 //! light) in f32 and expands them to RGB per bin in f64. It visits the lit front and back
@@ -18,11 +24,7 @@ use bssrdf_api::{Basis, BasisKind, KernelProjection, Surface};
 use rayon::prelude::*;
 
 use super::projection::{finish_projection, project_block, projected_channels, scale_single_channel, ProjAcc};
-use super::LaneBasis;
-use crate::pairs::{
-    dispatch, sweep, BinInfo, Binner, Chunk, Consumer, Kernel, LitPoints, MomentScatter, Receivers, Sources,
-    WeightBasis, LANES,
-};
+use crate::pairs::{dispatch, BinInfo, Binner, Kernel, LitPoints, MomentScatter, Receivers, Sources, WeightBasis};
 
 /// Fine projection bins: quantum 0 is r < pixel_size / 4 (u < 2^-4 px^2), then 2^4 slices
 /// per octave of u, a distance ratio of 1.016 to 1.031 per bin (2^(1/32) = 1.022 on average).
@@ -36,14 +38,10 @@ const BLOCK: usize = 16;
 /// load balance on many cores, few enough that their accumulators stay cheap.
 const SEGMENTS: usize = 32;
 
-/// How the pairs of one receiver are reduced.
-#[derive(Clone, Copy)]
-enum Plan {
-    /// Rows from the moment histogram: piecewise constant and piecewise linear.
-    Moments,
-    /// Per-pair evaluation, with the moment histogram if projecting.
-    Lanes,
-}
+/// Uniform cells over [0, R] that refine the fine log-spaced bins for the smooth bases: at
+/// large distances a log bin (about 2 % of r wide) is too wide for the tangent of a
+/// degree-30 polynomial, a cell of R / 1024 is not.
+pub const SMOOTH_CELLS: usize = 4096;
 
 /// The cells of a basis in pixel units as a [`Binner`] coarse grid (scale, cap, cut):
 /// piecewise-constant bins, piecewise-linear cells with a cut at R, or one cut at R.
@@ -59,14 +57,15 @@ pub(crate) fn basis_grid(basis: &Basis, ps: f64) -> (f64, usize, f64) {
 }
 
 /// The binner of the moment histogram for a basis (pixel units), fine or not.
-pub(crate) fn moment_binner(basis: &Basis, ps: f64, fine: bool, max_u: f64) -> Binner {
+pub(crate) fn moment_binner(basis: &Basis, ps: f64, projection: bool, max_u: f64) -> Binner {
     let (scale, cap, cut) = match basis.kind {
         BasisKind::PiecewiseConstant | BasisKind::PiecewiseLinear => basis_grid(basis, ps),
-        // Smooth bases do not need their support edge in the histogram: rows are evaluated
-        // per pair.
-        _ => (0.0, 0, f64::INFINITY),
+        _ => {
+            let r_px = basis.radius / ps;
+            (SMOOTH_CELLS as f64 / r_px, SMOOTH_CELLS, r_px * r_px)
+        }
     };
-    if fine {
+    if projection || is_smooth(basis) {
         Binner::fine(PROJECTION_MIN_EXP, PROJECTION_BITS, max_u, scale, cap, cut)
     } else {
         Binner::coarse(scale, cap, cut)
@@ -86,8 +85,6 @@ struct Histogram {
 /// Scratch of one worker, reused across blocks.
 struct Worker {
     histogram: Histogram,
-    vals: Vec<[f64; LANES]>,
-    acc: Vec<[[f64; LANES]; 3]>,
     /// Ft/pi S0 and Ft/pi S1 (surface unit) of the block's receivers: `[b][c][k]`.
     s0: Vec<f64>,
     s1: Vec<f64>,
@@ -95,11 +92,9 @@ struct Worker {
 }
 
 /// Everything the per-block kernel needs, shared by all workers.
-struct Setup<'a, E: LaneBasis> {
-    plan: Plan,
+struct Setup<'a> {
     basis: Basis,
     ps: f64,
-    src: &'a Sources,
     weights: &'a WeightBasis,
     /// The lit points of `src`: the pairs the histogram visits.
     points: &'a LitPoints,
@@ -109,55 +104,13 @@ struct Setup<'a, E: LaneBasis> {
     /// Per bin, the basis cell its pairs fall in ([`BinInfo::coarse`]), or [`NO_CELL`] for
     /// bins no pair reaches and pairs beyond the basis: the only part of `info` the rows use.
     cells: Vec<u32>,
+    /// The tangent coefficients of a smooth basis.
+    smooth: Option<SmoothTable>,
     projection: bool,
-    lanes: &'a E,
 }
 
-/// Sum over pairs of K B_h for all h, per channel, evaluated per pair.
-struct LaneRows<'a, E: LaneBasis> {
-    lanes: &'a E,
-    src: &'a Sources,
-    ps: f64,
-    radius: f64,
-    vals: &'a mut [[f64; LANES]],
-    acc: &'a mut [[[f64; LANES]; 3]],
-}
-
-impl<E: LaneBasis> Consumer for LaneRows<'_, E> {
-    #[inline(always)]
-    fn chunk(&mut self, c: &Chunk) {
-        for (u, k_soa) in [(c.uf, &self.src.kf_soa), (c.ub, &self.src.kb_soa)] {
-            let mut r = [0f64; LANES];
-            let mut inside = [0f64; LANES];
-            for l in 0..LANES {
-                let d = u[l].sqrt() as f64 * self.ps;
-                inside[l] = if d <= self.radius { 1.0 } else { 0.0 };
-                r[l] = d.min(self.radius);
-            }
-            let mut k = [[0f64; LANES]; 3];
-            for ch in 0..3 {
-                let src: &[f64; LANES] = k_soa[ch][c.j0..c.j0 + LANES].try_into().expect("full chunk");
-                for l in 0..LANES {
-                    k[ch][l] = src[l] * inside[l];
-                }
-            }
-            self.lanes.eval(&r, self.vals);
-            for (v, a) in self.vals.iter().zip(self.acc.iter_mut()) {
-                // Keeps the compiler from vectorising across basis functions (with gathers)
-                // instead of across the sixteen lanes.
-                let v: [f64; LANES] = *std::hint::black_box(v);
-                for ch in 0..3 {
-                    for l in 0..LANES {
-                        a[ch][l] += k[ch][l] * v[l];
-                    }
-                }
-            }
-        }
-    }
-}
-
-struct BlockJob<'a, 'b, E: LaneBasis, const R: usize, const S: usize> {
-    setup: &'a Setup<'a, E>,
+struct BlockJob<'a, 'b, const R: usize, const S: usize> {
+    setup: &'a Setup<'a>,
     worker: &'b mut Worker,
     /// Receivers first..first + rows.len() / (3 m); rows laid out `[i][c][h]`.
     first: usize,
@@ -175,7 +128,7 @@ impl Histogram {
     }
 }
 
-impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E, R, S> {
+impl<const R: usize, const S: usize> Kernel for BlockJob<'_, '_, R, S> {
     #[inline(always)]
     fn run(&mut self) {
         let s = self.setup;
@@ -189,38 +142,12 @@ impl<E: LaneBasis, const R: usize, const S: usize> Kernel for BlockJob<'_, '_, E
             let w = &mut *self.worker;
             let this = &mut self.rows[b * 3 * m..(b + 1) * 3 * m];
             let at = (rx, ry, rz);
-            match s.plan {
-                Plan::Moments => {
-                    w.histogram.sweep::<R, S>(s.binner, s.points, at);
-                    let h = &mut w.histogram;
-                    hist_rows::<R, S>(&s.basis, s.ps, &s.cells, &h.sums, &mut h.basis_rows);
-                    for c in 0..3 {
-                        for (cell, out) in this[c * m..(c + 1) * m].iter_mut().enumerate() {
-                            *out = (0..R).map(|p| s.weights.coef[c][p] * h.basis_rows[p * m + cell]).sum();
-                        }
-                    }
-                }
-                Plan::Lanes => {
-                    w.acc.iter_mut().for_each(|a| *a = [[0.0; LANES]; 3]);
-                    let mut lr = LaneRows {
-                        lanes: s.lanes,
-                        src: s.src,
-                        ps: s.ps,
-                        radius: s.basis.radius,
-                        vals: &mut w.vals,
-                        acc: &mut w.acc,
-                    };
-                    sweep(s.src, rx, ry, rz, &mut lr);
-                    // The histogram's own pass over the lit points repeats the distances, a
-                    // small cost beside evaluating m functions per pair above.
-                    if s.projection {
-                        w.histogram.sweep::<R, S>(s.binner, s.points, at);
-                    }
-                    for (h, a) in w.acc.iter().enumerate() {
-                        for c in 0..3 {
-                            this[c * m + h] = a[c].iter().sum();
-                        }
-                    }
+            w.histogram.sweep::<R, S>(s.binner, s.points, at);
+            let h = &mut w.histogram;
+            hist_rows::<R, S>(&s.basis, s.ps, &s.cells, s.smooth.as_ref(), &h.sums, &mut h.basis_rows);
+            for c in 0..3 {
+                for (cell, out) in this[c * m..(c + 1) * m].iter_mut().enumerate() {
+                    *out = (0..R).map(|p| s.weights.coef[c][p] * h.basis_rows[p * m + cell]).sum();
                 }
             }
             this.iter_mut().for_each(|v| *v *= ft);
@@ -259,9 +186,30 @@ const NO_CELL: u32 = u32::MAX;
 /// the pairs of each bin, exactly. Inlined into the dispatched kernel, so it is compiled for
 /// its vector instructions.
 #[inline(always)]
-fn hist_rows<const R: usize, const S: usize>(basis: &Basis, ps: f64, cells: &[u32], sums: &[f64], out: &mut [f64]) {
+fn hist_rows<const R: usize, const S: usize>(
+    basis: &Basis,
+    ps: f64,
+    cells: &[u32],
+    smooth: Option<&SmoothTable>,
+    sums: &[f64],
+    out: &mut [f64],
+) {
     let m = basis.count;
     out.fill(0.0);
+    if let Some(table) = smooth {
+        for (&bin, (value, slope)) in
+            table.bins.iter().zip(table.value.chunks_exact(m).zip(table.slope.chunks_exact(m)))
+        {
+            let slot = &sums[bin as usize * S..][..S];
+            for p in 0..R {
+                let (s0, s1) = (slot[2 * p], slot[2 * p + 1]);
+                for ((o, v), d) in out[p * m..(p + 1) * m].iter_mut().zip(value).zip(slope) {
+                    *o += s0 * v + s1 * d;
+                }
+            }
+        }
+        return;
+    }
     let bins = sums.chunks_exact(S).zip(cells).filter(|(_, &cell)| cell != NO_CELL);
     match basis.kind {
         BasisKind::PiecewiseConstant => {
@@ -292,7 +240,47 @@ fn hist_rows<const R: usize, const S: usize>(basis: &Basis, ps: f64, cells: &[u3
                 }
             }
         }
-        _ => unreachable!("smooth bases are evaluated per pair"),
+        _ => unreachable!("smooth bases are formed from their tangent table"),
+    }
+}
+
+fn is_smooth(basis: &Basis) -> bool {
+    !matches!(basis.kind, BasisKind::PiecewiseConstant | BasisKind::PiecewiseLinear)
+}
+
+/// A smooth basis's tangents on the bins inside its support that some pair can reach:
+/// `value[k][h]` = B_h(c) - c B_h'(c) and `slope[k][h]` = ps B_h'(c) (S1 is in pixels) for
+/// bin `bins[k]` with middle c, so that sum K B_h = value S0 + slope S1 on that bin.
+pub(crate) struct SmoothTable {
+    bins: Vec<u32>,
+    value: Vec<f64>,
+    slope: Vec<f64>,
+}
+
+impl SmoothTable {
+    fn new(basis: &Basis, ps: f64, info: &[Option<BinInfo>]) -> SmoothTable {
+        let m = basis.count;
+        let big_r = basis.radius;
+        let mut table = SmoothTable { bins: vec![], value: vec![], slope: vec![] };
+        let (mut lo, mut hi, mut mid) = (vec![0.0; m], vec![0.0; m], vec![0.0; m]);
+        // A step far below any bin's width, far above the rounding of B near r.
+        let step = big_r * 1e-7;
+        for (bin, bi) in info.iter().enumerate() {
+            let Some(bi) = bi.filter(|bi| bi.coarse < SMOOTH_CELLS) else { continue };
+            // The first quantum holds the pixel's own pair, at r = 0 exactly.
+            let c = if bi.quantum == 0 { 0.0 } else { (0.5 * (bi.r_lo + bi.r_hi) * ps).min(big_r) };
+            let (a, b) = ((c - step).max(0.0), (c + step).min(big_r));
+            basis.eval_all(c, &mut mid);
+            basis.eval_all(a, &mut lo);
+            basis.eval_all(b, &mut hi);
+            table.bins.push(bin as u32);
+            for h in 0..m {
+                let derivative = (hi[h] - lo[h]) / (b - a);
+                table.value.push(mid[h] - c * derivative);
+                table.slope.push(ps * derivative);
+            }
+        }
+        table
     }
 }
 
@@ -311,48 +299,34 @@ pub(crate) struct Assembled {
 }
 
 /// Assemble rows (and the projection) for `basis` over `receivers`.
-pub(crate) fn assemble<E: LaneBasis>(
-    surface: &Surface,
-    src: &Sources,
-    rec: &Receivers,
-    basis: Basis,
-    projection: bool,
-    lanes: &E,
-) -> Assembled {
-    let plan = match basis.kind {
-        BasisKind::PiecewiseConstant | BasisKind::PiecewiseLinear => Plan::Moments,
-        _ => Plan::Lanes,
-    };
+pub(crate) fn assemble(surface: &Surface, src: &Sources, rec: &Receivers, basis: Basis, projection: bool) -> Assembled {
     let max_u = src.max_distance_px().powi(2);
     let ps = surface.pixel_size;
     let binner = moment_binner(&basis, ps, projection, max_u);
     let info = binner.bin_info();
     let cells = bin_cells(&info, basis.count);
+    let smooth = is_smooth(&basis).then(|| SmoothTable::new(&basis, ps, &info));
     let weights = WeightBasis::new(src);
     let points = LitPoints::new(src, &weights);
-    let setup =
-        Setup { plan, basis, ps, src, weights: &weights, points: &points, rec, binner, info, cells, projection, lanes };
+    let setup = Setup { basis, ps, weights: &weights, points: &points, rec, binner, info, cells, smooth, projection };
     match weights.rank() {
-        0 | 1 => assemble_with::<E, 1, 2>(&setup),
-        2 => assemble_with::<E, 2, 4>(&setup),
-        _ => assemble_with::<E, 3, 8>(&setup),
+        0 | 1 => assemble_with::<1, 2>(&setup),
+        2 => assemble_with::<2, 4>(&setup),
+        _ => assemble_with::<3, 8>(&setup),
     }
 }
 
 /// [`assemble`] for a weight basis of R channels, histogram slots of S floats.
-fn assemble_with<E: LaneBasis, const R: usize, const S: usize>(setup: &Setup<E>) -> Assembled {
+fn assemble_with<const R: usize, const S: usize>(setup: &Setup) -> Assembled {
     let (m, bins, n) = (setup.basis.count, setup.binner.bins(), setup.rec.len());
-    let (plan, projection) = (setup.plan, setup.projection);
-    let histogram = matches!(plan, Plan::Moments) || projection;
+    let projection = setup.projection;
     let mut rows = vec![0.0; n * 3 * m];
     let new_worker = || Worker {
         histogram: Histogram {
-            hist: if histogram { vec![0.0; MomentScatter::<R, S>::len(bins)] } else { vec![] },
+            hist: vec![0.0; MomentScatter::<R, S>::len(bins)],
             sums: vec![],
             basis_rows: vec![0.0; R * m],
         },
-        vals: if matches!(plan, Plan::Lanes) { vec![[0.0; LANES]; m] } else { vec![] },
-        acc: if matches!(plan, Plan::Lanes) { vec![[[0.0; LANES]; 3]; m] } else { vec![] },
         s0: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
         s1: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
         proj: projection.then(|| ProjAcc::new(m, bins, projected_channels(setup.weights))),
@@ -369,7 +343,7 @@ fn assemble_with<E: LaneBasis, const R: usize, const S: usize>(setup: &Setup<E>)
             let mut worker = new_worker();
             for (b, out) in out.chunks_mut(row_len).enumerate() {
                 let first = (segment * blocks_per_segment + b) * BLOCK;
-                let mut job = BlockJob::<E, R, S> { setup, worker: &mut worker, first, rows: out };
+                let mut job = BlockJob::<R, S> { setup, worker: &mut worker, first, rows: out };
                 dispatch(&mut job);
             }
             worker.proj
@@ -387,7 +361,6 @@ fn assemble_with<E: LaneBasis, const R: usize, const S: usize>(setup: &Setup<E>)
 mod tests {
     use super::*;
     use crate::assemble::system::tests::small_problem;
-    use crate::assemble::system::NoLanes;
 
     #[test]
     fn projection_bins_refine_the_basis_cells() {
@@ -420,7 +393,7 @@ mod tests {
         let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 12, radius: 30.0 * s.pixel_size };
         let on = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            let out = pool.install(|| assemble(&s, &src, &rec, basis, true, &NoLanes));
+            let out = pool.install(|| assemble(&s, &src, &rec, basis, true));
             let p = out.projection.expect("projection requested");
             (out.rows, p.map(|k| (k.weight.data, k.centroid.data)))
         };
