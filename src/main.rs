@@ -235,6 +235,8 @@ fn run(command: Command) -> Result<ExitCode> {
             let rows = bssrdf::sweep::sweep(&session, &request, &axes, &config(&cache, None), &out, columns.as_deref())
                 .map_err(report)?;
             let plotted = write_sweep_plots(&out, &rows)?;
+            let figures: &[&str] = if plotted { &["sweep.png", "sweep-log.png"] } else { &[] };
+            bssrdf::sweep::write_html(&out, &axes, &rows, columns.as_deref(), figures).map_err(report)?;
             for r in &rows {
                 for w in &r.warnings {
                     eprintln!("warning: {w} (variant {})", r.variant);
@@ -250,7 +252,7 @@ fn run(command: Command) -> Result<ExitCode> {
                 );
             }
             eprintln!(
-                "{} variants ({} failed); tables in {} and sweep.md{}",
+                "{} variants ({} failed); tables in {}, sweep.md and sweep.html{}",
                 rows.len(),
                 failed.len(),
                 out.join("sweep.csv").display(),

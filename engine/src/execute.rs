@@ -432,24 +432,22 @@ impl<'a> Coordinator<'a> {
         if let Some(bar) = &self.overall {
             bar.inc_length(1);
         }
-        let spinner = self.multi.as_ref().map(|m| {
-            let bar = m.add(ProgressBar::new_spinner());
-            bar.set_style(ProgressStyle::with_template("  {spinner} {msg} {elapsed}").expect("valid template"));
-            bar.set_message(format!("`{}` ({})", node.id, node.kind.kind()));
-            bar.enable_steady_tick(std::time::Duration::from_millis(120));
-            bar
-        });
+        let spinner = self.multi.as_ref().map(|m| NodeBar::new(m, &format!("`{}` ({})", node.id, node.kind.kind())));
         let (store, key, print) = (self.store, self.keys[i].expect("keyed"), self.prints[i].clone());
         let tx = tx.clone();
         self.in_flight += 1;
         scope.spawn(move |_| {
             let t = Instant::now();
             let ctx = RunContext::new(&node.id, &node.params, &inputs).with_upstream_warnings(&shown);
+            let ctx = match &spinner {
+                Some(bar) => ctx.with_progress(bar),
+                None => ctx,
+            };
             let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.kind.run(&ctx)));
             let own = ctx.into_warnings();
             let seconds = t.elapsed().as_secs_f64();
             if let Some(bar) = spinner {
-                bar.finish_and_clear();
+                bar.bar.finish_and_clear();
             }
             let label = format!("`{}` ({})", node.id, node.kind.kind());
             let outcome = match result {
@@ -651,6 +649,38 @@ fn check_outputs(node: &crate::validate::PlanNode, outputs: StoredOutputs) -> Re
         }
     }
     Ok(outputs)
+}
+
+/// A running node's line under the overall bar: a spinner with its elapsed time, which
+/// becomes a bar with an estimate of the time left once the node reports its progress.
+struct NodeBar {
+    bar: ProgressBar,
+    counting: std::sync::atomic::AtomicBool,
+}
+
+impl NodeBar {
+    fn new(multi: &MultiProgress, label: &str) -> NodeBar {
+        let bar = multi.add(ProgressBar::new_spinner());
+        bar.set_style(ProgressStyle::with_template("  {spinner} {msg} {elapsed}").expect("valid template"));
+        bar.set_message(label.to_string());
+        bar.enable_steady_tick(std::time::Duration::from_millis(120));
+        NodeBar { bar, counting: std::sync::atomic::AtomicBool::new(false) }
+    }
+}
+
+impl bssrdf_api::ProgressSink for NodeBar {
+    fn report(&self, done: u64, total: u64) {
+        if !self.counting.swap(true, std::sync::atomic::Ordering::Relaxed) {
+            self.bar.set_style(
+                ProgressStyle::with_template("  {msg} {bar:24} {percent:>3}% {elapsed}, about {eta} left")
+                    .expect("valid template"),
+            );
+        }
+        if self.bar.length() != Some(total) {
+            self.bar.set_length(total);
+        }
+        self.bar.set_position(done);
+    }
 }
 
 fn progress_bars(enabled: bool) -> (Option<MultiProgress>, Option<ProgressBar>) {

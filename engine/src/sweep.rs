@@ -204,9 +204,10 @@ pub fn sweep(
         rows.push(SweepRow { variant, values, fields, ran, warnings });
     }
     let all: Vec<&String> = rows.iter().flat_map(|r| r.fields.keys()).collect::<BTreeSet<_>>().into_iter().collect();
-    let (columns, md_columns): (Vec<&String>, Vec<&String>) = match columns {
-        Some(wanted) => (wanted.iter().collect(), wanted.iter().collect()),
-        None => (all.clone(), headline_columns(&rows, &all)),
+    let requested_columns = columns;
+    let columns: Vec<&String> = match columns {
+        Some(wanted) => wanted.iter().collect(),
+        None => all.clone(),
     };
     let mut csv = String::from("variant");
     for a in axes {
@@ -233,27 +234,104 @@ pub fn sweep(
     let path = out_dir.join("sweep.csv");
     write_atomic(&path, csv.as_bytes())
         .map_err(|e| SessionError::Io(format!("cannot write {}: {e}", path.display())))?;
-    let columns = md_columns;
-    let header: Vec<&str> = axes.iter().map(|a| a.name.as_str()).chain(columns.iter().map(|c| c.as_str())).collect();
-    let mut md = String::from("| variant |");
-    for h in &header {
-        md.push_str(&format!(" {h} |"));
-    }
-    md.push_str(&format!("\n|{}\n", " --- |".repeat(header.len() + 1)));
-    for r in &rows {
-        md.push_str(&format!("| {} |", r.variant));
-        for v in &r.values {
-            md.push_str(&format!(" {v} |"));
-        }
-        for c in &columns {
-            md.push_str(&format!(" {} |", r.fields.get(*c).map(|v| pretty_number(v)).unwrap_or_else(|| "-".into())));
+    let table = shown_table(axes, &rows, requested_columns);
+    let mut md = String::new();
+    for (n, line) in table.iter().enumerate() {
+        md.push('|');
+        for cell in line {
+            md.push_str(&format!(" {cell} |"));
         }
         md.push('\n');
+        if n == 0 {
+            md.push_str(&format!("|{}\n", " --- |".repeat(line.len())));
+        }
     }
     let path = out_dir.join("sweep.md");
     write_atomic(&path, md.as_bytes())
         .map_err(|e| SessionError::Io(format!("cannot write {}: {e}", path.display())))?;
     Ok(rows)
+}
+
+/// The table `sweep.md` and `sweep.html` show, header first: the variant, the axes' values
+/// and the columns asked for, or without `--columns` the headline ones.
+fn shown_table(axes: &[Axis], rows: &[SweepRow], requested: Option<&[String]>) -> Vec<Vec<String>> {
+    let all: Vec<&String> = rows.iter().flat_map(|r| r.fields.keys()).collect::<BTreeSet<_>>().into_iter().collect();
+    let columns: Vec<&String> = match requested {
+        Some(wanted) => wanted.iter().collect(),
+        None => headline_columns(rows, &all),
+    };
+    let header = std::iter::once("variant".to_string())
+        .chain(axes.iter().map(|a| a.name.clone()))
+        .chain(columns.iter().map(|c| c.to_string()))
+        .collect();
+    let body = rows.iter().map(|r| {
+        std::iter::once(r.variant.clone())
+            .chain(r.values.iter().cloned())
+            .chain(columns.iter().map(|c| r.fields.get(*c).map(|v| pretty_number(v)).unwrap_or_else(|| "-".into())))
+            .collect()
+    });
+    std::iter::once(header).chain(body).collect()
+}
+
+/// `sweep.html` in `out_dir`: the table of `sweep.md`, each variant linked to its
+/// `report.html` where it wrote one, its warnings, and the `figures` (image files in
+/// `out_dir`, such as the overlay of the variants' profiles) above the table.
+pub fn write_html(
+    out_dir: &Path,
+    axes: &[Axis],
+    rows: &[SweepRow],
+    columns: Option<&[String]>,
+    figures: &[&str],
+) -> Result<(), SessionError> {
+    let escape = |t: &str| t.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;");
+    let table = shown_table(axes, rows, columns);
+    let mut html = String::from(
+        "<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>Sweep</title><style>\
+         body{font-family:sans-serif;margin:2em}table{border-collapse:collapse}\
+         td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}td:first-child{text-align:left}\
+         tr.failed{background:#fdd}img{max-width:48%;margin-right:1%}ul{color:#840}</style></head><body>\n\
+         <h1>Sweep</h1>\n",
+    );
+    for f in figures {
+        html.push_str(&format!("<img src=\"{}\" alt=\"{}\">", escape(f), escape(f)));
+    }
+    html.push_str("\n<table>\n<tr>");
+    for h in &table[0] {
+        html.push_str(&format!("<th>{}</th>", escape(h)));
+    }
+    html.push_str("</tr>\n");
+    for (row, cells) in rows.iter().zip(&table[1..]) {
+        let failed = row.fields.get("status").is_some_and(|s| s == "failed");
+        html.push_str(if failed { "<tr class=\"failed\">" } else { "<tr>" });
+        for (n, cell) in cells.iter().enumerate() {
+            let report = Path::new(&row.variant).join("report.html");
+            if n == 0 && out_dir.join(&report).is_file() {
+                html.push_str(&format!(
+                    "<td><a href=\"{}\">{}</a></td>",
+                    escape(&report.to_string_lossy()),
+                    escape(cell)
+                ));
+            } else {
+                html.push_str(&format!("<td>{}</td>", escape(cell)));
+            }
+        }
+        html.push_str("</tr>\n");
+    }
+    html.push_str("</table>\n");
+    let warned: Vec<&SweepRow> = rows.iter().filter(|r| !r.warnings.is_empty()).collect();
+    if !warned.is_empty() {
+        html.push_str("<h2>Warnings</h2>\n");
+        for r in warned {
+            html.push_str(&format!("<h3>{}</h3>\n<ul>", escape(&r.variant)));
+            for w in &r.warnings {
+                html.push_str(&format!("<li>[{}] {}</li>", escape(&w.node), escape(&w.message)));
+            }
+            html.push_str("</ul>\n");
+        }
+    }
+    html.push_str("</body></html>\n");
+    let path = out_dir.join("sweep.html");
+    write_atomic(&path, html.as_bytes()).map_err(|e| SessionError::Io(format!("cannot write {}: {e}", path.display())))
 }
 
 /// Most result columns `sweep.md` shows by default (`sweep.csv` has them all).

@@ -326,6 +326,12 @@ fn sweep_runs_shared_nodes_once_and_tabulates_json_outputs() {
     }
     assert!(!md_header.contains("seconds.a") && !md_header.contains("wall_seconds"), "{md_header}");
     assert!(s.path("sweep/sum.bias-2__big-times_hundred/big.json").is_file());
+    // The page shows the same table, one row per variant, and the figures it is given.
+    bssrdf::sweep::write_html(&s.path("sweep"), &axes, &rows, None, &["sweep.png"]).unwrap();
+    let html = String::from_utf8(read(&s.path("sweep/sweep.html"))).unwrap();
+    assert!(html.contains("<img src=\"sweep.png\""), "{html}");
+    assert_eq!(html.matches("<tr>").count(), 1 + rows.len(), "{html}");
+    assert!(html.contains("<th>big.value</th>") && html.contains("<td>sum.bias-2__big-times_hundred</td>"), "{html}");
 }
 
 #[test]

@@ -17,7 +17,9 @@ pub mod param;
 pub mod profile;
 pub mod value;
 
-pub use node::{compose_version, Node, NodeError, Outputs, PortSpec, Registry, RunContext, Warning};
+pub use node::{
+    compose_version, Node, NodeError, Outputs, PortSpec, Progress, ProgressSink, Registry, RunContext, Warning,
+};
 pub use param::{ParamSpec, ParamType, Params};
 pub use profile::{Basis, BasisKind, ChannelProfile, DipoleParams, HermiteCurve, Profile};
 pub use value::*;

@@ -2,6 +2,7 @@
 
 use std::collections::BTreeMap;
 use std::fmt;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
 use crate::param::{ParamSpec, Params};
@@ -79,9 +80,39 @@ impl fmt::Display for Warning {
     }
 }
 
+/// Where a node's progress goes while it runs: the engine draws it as a bar on a terminal;
+/// elsewhere nothing listens.
+pub trait ProgressSink: Sync {
+    /// `done` of `total` units of the node's work are finished.
+    fn report(&self, done: u64, total: u64);
+}
+
+/// A count of the units of one long loop of a node (receivers assembled, pixels rendered),
+/// from [`RunContext::progress`]. Cheap to advance from the threads of a parallel loop.
+pub struct Progress<'a> {
+    sink: Option<&'a dyn ProgressSink>,
+    total: u64,
+    done: AtomicU64,
+}
+
+impl<'a> Progress<'a> {
+    /// A count nobody watches, for code run outside the engine.
+    pub fn silent() -> Progress<'static> {
+        Progress { sink: None, total: 0, done: AtomicU64::new(0) }
+    }
+
+    /// `units` more are finished.
+    pub fn advance(&self, units: u64) {
+        let done = self.done.fetch_add(units, Ordering::Relaxed) + units;
+        if let Some(sink) = self.sink {
+            sink.report(done.min(self.total), self.total);
+        }
+    }
+}
+
 /// Everything a node sees when it runs: its parameters and its connected inputs, the
 /// warnings of the nodes upstream of it (for kinds that ask, see
-/// [`Node::reads_upstream_warnings`]), and a place to report its own.
+/// [`Node::reads_upstream_warnings`]), a place to report its own, and one for its progress.
 ///
 /// Made with [`RunContext::new`], so that new fields do not break its callers.
 pub struct RunContext<'a> {
@@ -91,12 +122,24 @@ pub struct RunContext<'a> {
     upstream_warnings: &'a [Warning],
     /// A mutex, not a cell: a node may warn from the threads of its own parallel loops.
     warnings: Mutex<Vec<String>>,
+    progress: Option<&'a dyn ProgressSink>,
 }
 
 impl<'a> RunContext<'a> {
     /// A context with no upstream warnings and none reported yet.
     pub fn new(node_id: &'a str, params: &'a Params, inputs: &'a BTreeMap<String, Arc<Value>>) -> Self {
-        RunContext { node_id, params, inputs, upstream_warnings: &[], warnings: Mutex::new(Vec::new()) }
+        RunContext { node_id, params, inputs, upstream_warnings: &[], warnings: Mutex::new(Vec::new()), progress: None }
+    }
+
+    /// The same context, reporting the node's progress to `sink`.
+    pub fn with_progress(self, sink: &'a dyn ProgressSink) -> Self {
+        RunContext { progress: Some(sink), ..self }
+    }
+
+    /// A count of `total` units for the node's longest loop, shown to the user while the
+    /// node runs (a node that takes more than a second should report one).
+    pub fn progress(&self, total: u64) -> Progress<'a> {
+        Progress { sink: self.progress, total, done: AtomicU64::new(0) }
     }
 
     /// The same context, showing `warnings` as those of the nodes upstream.

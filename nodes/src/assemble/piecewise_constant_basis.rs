@@ -53,7 +53,7 @@ mod tests {
     fn rows(s: &Surface, irr: &bssrdf_api::Irradiance, receivers: &[u32], basis: Basis, projection: bool) -> Assembled {
         let src = Sources::new(s, irr);
         let rec = Receivers::new(s, irr, receivers.to_vec());
-        assemble(s, &src, &rec, basis, projection)
+        assemble(s, &src, &rec, basis, projection, &bssrdf_api::Progress::silent())
     }
 
     #[test]
@@ -84,6 +84,31 @@ mod tests {
                 assert!((sf - sb).abs() <= 1e-5 * sb + 1.01 * k_max, "{sf} vs {sb}");
             }
         }
+    }
+
+    /// The assembly reports its progress by receivers, and ends at the total.
+    #[test]
+    fn assembly_reports_progress_up_to_every_receiver() {
+        struct Record(std::sync::Mutex<Vec<(u64, u64)>>);
+        impl bssrdf_api::ProgressSink for Record {
+            fn report(&self, done: u64, total: u64) {
+                self.0.lock().unwrap().push((done, total));
+            }
+        }
+        let (s, irr, receivers) = small_problem(40);
+        let src = Sources::new(&s, &irr);
+        let rec = Receivers::new(&s, &irr, receivers.clone());
+        let sink = Record(std::sync::Mutex::new(Vec::new()));
+        let params = bssrdf_api::Params::default();
+        let inputs = std::collections::BTreeMap::new();
+        let ctx = bssrdf_api::RunContext::new("basis", &params, &inputs).with_progress(&sink);
+        let progress = ctx.progress(rec.len() as u64);
+        let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 8, radius: 5.0 };
+        assemble(&s, &src, &rec, basis, true, &progress);
+        let reports = sink.0.into_inner().unwrap();
+        assert!(reports.len() > 1, "{reports:?}");
+        assert!(reports.iter().all(|&(done, total)| total == receivers.len() as u64 && done <= total));
+        assert_eq!(reports.iter().map(|r| r.0).max(), Some(receivers.len() as u64));
     }
 
     #[test]
@@ -131,7 +156,7 @@ mod tests {
             let channels: Vec<ChannelProfile> =
                 dip.iter().map(|d| ChannelProfile { dipole: Some(*d), ..Default::default() }).collect();
             let table = profile_table(&channels, s.pixel_size, src.max_distance_px().powi(2));
-            let b = forward(&src, &rec, &table);
+            let b = forward(&src, &rec, &table, &bssrdf_api::Progress::silent());
             for c in 0..3 {
                 let p = &proj[c];
                 for h in 0..20 {

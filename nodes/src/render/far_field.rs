@@ -596,17 +596,19 @@ impl Kernel for FarJob<'_> {
 /// L_i of Eq. 3 with the far field summarised: receivers in blocks of [`RECEIVER_BLOCK`]^2
 /// pixels, each block with one list of exact pixels and one of tile summaries. `rec` holds
 /// the receivers block by block as [`block_order`] lists them, `blocks` the start of each
-/// block and the end. Every receiver's sum is made by one thread in a fixed order, so the
-/// result does not depend on scheduling.
+/// block and the end; `size` is the image's. Every receiver's sum is made by one thread in
+/// a fixed order, so the result does not depend on scheduling.
 pub(super) fn forward_far(
     src: &Sources,
     rec: &Receivers,
     blocks: &[usize],
     table: &ProfileTable,
     size: (usize, usize),
-    max_u: f64,
     open: Opening,
+    progress: &bssrdf_api::Progress,
 ) -> Vec<[f64; 3]> {
+    // The table covers the sources' largest distance, as the integral of its tail must.
+    let max_u = src.max_distance_px().powi(2);
     let pyramid = Pyramid::new(src, size.0, size.1);
     let int = Integral::new(table, max_u);
     let near_table = NearTable::new(table);
@@ -638,7 +640,9 @@ pub(super) fn forward_far(
             }
             far.pad();
             let points = &pyramid.chunks;
+            let receivers = out.len() as u64;
             dispatch(&mut FarJob { points, near, far, rec, table: &near_table, int: &int, first, out });
+            progress.advance(receivers);
         },
     );
     out
@@ -687,7 +691,8 @@ mod tests {
         let pixels: Vec<u32> =
             (0..s.mask.len()).filter(|&p| s.mask.data[p]).map(|p| p as u32).step_by(stride).collect();
         let rec = Receivers::new(s, irr, pixels);
-        let exact = forward(&src, &rec, &profile_table(&profile.channels, s.pixel_size, src.max_distance_px().powi(2)));
+        let table = profile_table(&profile.channels, s.pixel_size, src.max_distance_px().powi(2));
+        let exact = forward(&src, &rec, &table, &bssrdf_api::Progress::silent());
         let (mut num, mut den) = (0f64, 0f64);
         for (&p, e) in rec.pixel.iter().zip(&exact) {
             for (f, e) in fast.data[p as usize].iter().zip(e) {

@@ -26,8 +26,8 @@ use bssrdf_api::node::Outputs;
 #[cfg(test)]
 use bssrdf_api::ChannelProfile;
 use bssrdf_api::{
-    DistanceUnit, Grid, Image, Irradiance, Node, NodeError, ParamSpec, Params, PortSpec, Profile, RunContext, Surface,
-    Value, ValueType,
+    DistanceUnit, Grid, Image, Irradiance, Node, NodeError, ParamSpec, Params, PortSpec, Profile, Progress, RunContext,
+    Surface, Value, ValueType,
 };
 use rayon::prelude::*;
 use serde::Deserialize;
@@ -132,10 +132,13 @@ impl Kernel for RenderJob<'_> {
 }
 
 /// L_i of Eq. 3 for every receiver, Rd from `table`.
-pub(crate) fn forward(src: &Sources, rec: &Receivers, table: &ProfileTable) -> Vec<[f64; 3]> {
+/// `progress` advances by one per receiver.
+pub(crate) fn forward(src: &Sources, rec: &Receivers, table: &ProfileTable, progress: &Progress) -> Vec<[f64; 3]> {
     let mut out = vec![[0.0; 3]; rec.len()];
     out.par_chunks_mut(BLOCK).enumerate().for_each(|(blk, out)| {
+        let receivers = out.len() as u64;
         dispatch(&mut RenderJob { src, rec, table, first: blk * BLOCK, out });
+        progress.advance(receivers);
     });
     out
 }
@@ -221,15 +224,17 @@ pub(crate) fn profile_in_surface_unit(profile: &Profile, surface: &Surface, port
 /// field summarised ([`Accuracy::Fast`], within 1e-3 relative RMS of the exact sum).
 #[cfg(test)]
 pub(crate) fn render_image(surface: &Surface, irradiance: &Irradiance, profile: &Profile) -> Image {
-    render_image_with(surface, irradiance, profile, Accuracy::Fast)
+    render_image_with(surface, irradiance, profile, Accuracy::Fast, &Progress::silent())
 }
 
-/// The image of the forward model with a choice between the exact all-pairs sum and the far field.
+/// The image of the forward model with a choice between the exact all-pairs sum and the far
+/// field; `progress` advances by one per object pixel.
 pub(crate) fn render_image_with(
     surface: &Surface,
     irradiance: &Irradiance,
     profile: &Profile,
     accuracy: Accuracy,
+    progress: &Progress,
 ) -> Image {
     // Row-major sources: neighbours in the sweep have close distances and share table rows.
     let src = Sources::with_order(surface, irradiance, false);
@@ -240,7 +245,7 @@ pub(crate) fn render_image_with(
             let pixels: Vec<u32> =
                 (0..surface.mask.len()).filter(|&p| surface.mask.data[p]).map(|p| p as u32).collect();
             let rec = Receivers::new(surface, irradiance, pixels);
-            let l = forward(&src, &rec, &table);
+            let l = forward(&src, &rec, &table, progress);
             (rec, l)
         }
         Accuracy::Fast => {
@@ -248,7 +253,7 @@ pub(crate) fn render_image_with(
             let (pixels, blocks) = block_order(&surface.mask);
             let rec = Receivers::new(surface, irradiance, pixels);
             let size = (surface.width(), surface.height());
-            let l = forward_far(&src, &rec, &blocks, &table, size, max_u, open);
+            let l = forward_far(&src, &rec, &blocks, &table, size, open, progress);
             (rec, l)
         }
     };
@@ -330,7 +335,8 @@ impl Node for Render {
         check_profile(profile, "profile")?;
         let profile = profile_in_surface_unit(profile, surface, "profile")?;
         let irradiance = compute(surface, &lights, eta);
-        let mut image = render_image_with(surface, &irradiance, &profile, settings.accuracy);
+        let progress = ctx.progress(surface.mask.data.iter().filter(|&&m| m).count() as u64);
+        let mut image = render_image_with(surface, &irradiance, &profile, settings.accuracy, &progress);
         if let Some(phong) = settings.highlight {
             phong.add_to(&mut image, surface, &lights);
         }
@@ -455,7 +461,8 @@ mod tests {
         let src = Sources::with_order(&s, &irr, false);
         let pixels: Vec<u32> = (0..s.mask.len()).filter(|&p| s.mask.data[p]).map(|p| p as u32).collect();
         let rec = Receivers::new(&s, &irr, pixels);
-        let l = forward(&src, &rec, &profile_table(&profile.channels, s.pixel_size, src.max_distance_px().powi(2)));
+        let table = profile_table(&profile.channels, s.pixel_size, src.max_distance_px().powi(2));
+        let l = forward(&src, &rec, &table, &Progress::silent());
         let exact = render_with(true);
         for (&p, v) in rec.pixel.iter().zip(&l) {
             assert_eq!(exact.data[p as usize], [v[0] as f32, v[1] as f32, v[2] as f32]);
@@ -473,12 +480,12 @@ mod tests {
         let irr = compute(&s, &lights, 1.3);
         let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 12, radius: 6.0 };
         let w: [Vec<f64>; 3] = std::array::from_fn(|c| (0..12).map(|h| (-(h as f64) * 0.4 - c as f64).exp()).collect());
-        let image = render_image_with(&s, &irr, &raw_profile(basis, w.clone()), Accuracy::Exact);
+        let image = render_image_with(&s, &irr, &raw_profile(basis, w.clone()), Accuracy::Exact, &Progress::silent());
         let pixels: Vec<u32> = (0..s.mask.len()).filter(|&p| s.mask.data[p]).map(|p| p as u32).collect();
         let src = Sources::new(&s, &irr);
         let rec = Receivers::new(&s, &irr, pixels.clone());
         for projection in [false, true] {
-            let rows = assemble(&s, &src, &rec, basis, projection).rows;
+            let rows = assemble(&s, &src, &rec, basis, projection, &bssrdf_api::Progress::silent()).rows;
             for (i, &p) in pixels.iter().enumerate() {
                 for c in 0..3 {
                     let aw: f64 = (0..12).map(|h| rows[(i * 3 + c) * 12 + h] * w[c][h]).sum();

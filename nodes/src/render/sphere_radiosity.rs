@@ -538,7 +538,13 @@ mod tests {
         for (name, p) in &profiles {
             let ours = render_sphere(&s, diameter / 2.0, p, &lights(), &tr).unwrap();
             for (l, light) in lights().iter().enumerate() {
-                let exact = render_image_with(&s, &compute(&s, std::slice::from_ref(light), eta), p, Accuracy::Exact);
+                let exact = render_image_with(
+                    &s,
+                    &compute(&s, std::slice::from_ref(light), eta),
+                    p,
+                    Accuracy::Exact,
+                    &bssrdf_api::Progress::silent(),
+                );
                 let (all, inner) = rel_rms(&s, &ours[l], &exact, 0.3);
                 println!("{name:14} light {l}: relative RMS {all:.2e} (n.z >= 0.3: {inner:.2e})");
                 assert!(all <= bounds[l], "{name}, light {l}: {all:.2e} > {:.0e}", bounds[l]);
@@ -550,7 +556,13 @@ mod tests {
         let ours = [s.clone(), fine.clone()].map(|s| render_sphere(&s, diameter / 2.0, &p, &lights(), &tr).unwrap());
         for (l, light) in lights().iter().enumerate() {
             let err = [(&s, &ours[0]), (&fine, &ours[1])].map(|(s, ours)| {
-                let exact = render_image_with(s, &compute(s, std::slice::from_ref(light), eta), &p, Accuracy::Exact);
+                let exact = render_image_with(
+                    s,
+                    &compute(s, std::slice::from_ref(light), eta),
+                    &p,
+                    Accuracy::Exact,
+                    &bssrdf_api::Progress::silent(),
+                );
                 rel_rms(s, &ours[l], &exact, 0.3).0
             });
             println!("raw 20 bins, light {l}: {:.2e} at 64 px, {:.2e} at 128 px", err[0], err[1]);

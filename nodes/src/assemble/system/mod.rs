@@ -183,7 +183,8 @@ pub(crate) fn run(ctx: &RunContext, kind: BasisKind) -> Result<Outputs, NodeErro
     let basis = Basis { kind, count: p.count, radius };
     let rec = Receivers::new(prob.surface, prob.irradiance, prob.receivers.clone());
     let src = Sources::new(prob.surface, prob.irradiance);
-    let out = assemble(prob.surface, &src, &rec, basis, p.projection);
+    let progress = ctx.progress(rec.len() as u64);
+    let out = assemble(prob.surface, &src, &rec, basis, p.projection, &progress);
     Ok(Outputs::from([("system".to_string(), Value::System(system(&prob, basis, out)))]))
 }
 
@@ -317,7 +318,7 @@ pub(crate) mod tests {
             let same = brute_rows(&s, &irr, &receivers, &basis, true);
             let exact = (radius > 20.0).then(|| brute_rows(&s, &irr, &receivers, &basis, false));
             for projection in [false, true] {
-                let out = assemble(&s, &src, &rec, basis, projection);
+                let out = assemble(&s, &src, &rec, basis, projection, &bssrdf_api::Progress::silent());
                 assert_eq!(out.projection.is_some(), projection);
                 assert_rows_match(&out.rows, &same, m, tol_same);
                 if let Some(exact) = &exact {
@@ -337,7 +338,12 @@ pub(crate) mod tests {
         for kind in [BasisKind::Gaussian, BasisKind::Hermite, BasisKind::Legendre] {
             let basis = Basis { kind, count: 30, radius: 48.0 * s.pixel_size };
             let brute = brute_rows(&s, &irr, &receivers, &basis, true);
-            assert_rows_match(&assemble(&s, &src, &rec, basis, false).rows, &brute, 30, SMOOTH_ROWS);
+            assert_rows_match(
+                &assemble(&s, &src, &rec, basis, false, &bssrdf_api::Progress::silent()).rows,
+                &brute,
+                30,
+                SMOOTH_ROWS,
+            );
         }
     }
 }

@@ -20,7 +20,7 @@
 //! light) in f32 and expands them to RGB per bin in f64. It visits the lit front and back
 //! points only ([`LitPoints`]); the other pairs add zero.
 
-use bssrdf_api::{Basis, BasisKind, KernelProjection, Surface};
+use bssrdf_api::{Basis, BasisKind, KernelProjection, Progress, Surface};
 use rayon::prelude::*;
 
 use super::projection::{finish_projection, project_block, projected_channels, scale_single_channel, ProjAcc};
@@ -298,8 +298,16 @@ pub(crate) struct Assembled {
     pub projection: Option<[KernelProjection; 3]>,
 }
 
-/// Assemble rows (and the projection) for `basis` over `receivers`.
-pub(crate) fn assemble(surface: &Surface, src: &Sources, rec: &Receivers, basis: Basis, projection: bool) -> Assembled {
+/// Assemble rows (and the projection) for `basis` over `receivers`, advancing `progress` by
+/// one per receiver.
+pub(crate) fn assemble(
+    surface: &Surface,
+    src: &Sources,
+    rec: &Receivers,
+    basis: Basis,
+    projection: bool,
+    progress: &Progress,
+) -> Assembled {
     let max_u = src.max_distance_px().powi(2);
     let ps = surface.pixel_size;
     let binner = moment_binner(&basis, ps, projection, max_u);
@@ -310,14 +318,14 @@ pub(crate) fn assemble(surface: &Surface, src: &Sources, rec: &Receivers, basis:
     let points = LitPoints::new(src, &weights);
     let setup = Setup { basis, ps, weights: &weights, points: &points, rec, binner, info, cells, smooth, projection };
     match weights.rank() {
-        0 | 1 => assemble_with::<1, 2>(&setup),
-        2 => assemble_with::<2, 4>(&setup),
-        _ => assemble_with::<3, 8>(&setup),
+        0 | 1 => assemble_with::<1, 2>(&setup, progress),
+        2 => assemble_with::<2, 4>(&setup, progress),
+        _ => assemble_with::<3, 8>(&setup, progress),
     }
 }
 
 /// [`assemble`] for a weight basis of R channels, histogram slots of S floats.
-fn assemble_with<const R: usize, const S: usize>(setup: &Setup) -> Assembled {
+fn assemble_with<const R: usize, const S: usize>(setup: &Setup, progress: &Progress) -> Assembled {
     let (m, bins, n) = (setup.basis.count, setup.binner.bins(), setup.rec.len());
     let projection = setup.projection;
     let mut rows = vec![0.0; n * 3 * m];
@@ -343,8 +351,10 @@ fn assemble_with<const R: usize, const S: usize>(setup: &Setup) -> Assembled {
             let mut worker = new_worker();
             for (b, out) in out.chunks_mut(row_len).enumerate() {
                 let first = (segment * blocks_per_segment + b) * BLOCK;
+                let receivers = out.len() / (3 * m);
                 let mut job = BlockJob::<R, S> { setup, worker: &mut worker, first, rows: out };
                 dispatch(&mut job);
+                progress.advance(receivers as u64);
             }
             worker.proj
         })
@@ -393,7 +403,7 @@ mod tests {
         let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 12, radius: 30.0 * s.pixel_size };
         let on = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            let out = pool.install(|| assemble(&s, &src, &rec, basis, true));
+            let out = pool.install(|| assemble(&s, &src, &rec, basis, true, &Progress::silent()));
             let p = out.projection.expect("projection requested");
             (out.rows, p.map(|k| (k.weight.data, k.centroid.data)))
         };
