@@ -6,8 +6,10 @@
 //! and propose the number of lights and their azimuths from a fit of wrapped, clamped cosine
 //! lobes that seeded weighted k-means++ starts. The third, in `detect/shading.rs`, finds each
 //! light's direction from the shading inside the object, on the normals of the matte's
-//! smooth inflation, and keeps an extra light only while the interior needs it too. The
-//! fourth is here, with the checks of the inputs and the parameters:
+//! smooth inflation, and keeps an extra light only while the interior needs it too. Here
+//! the inflation's swelling is chosen (the ellipsoid or a flatter-topped shape, by the fit's
+//! residual on a coarser lattice of samples), and the fourth step is here too, with the
+//! checks of the inputs and the parameters:
 //!
 //! 4. The relative RGB intensities: the same model fitted per channel with the directions
 //!    fixed. A single image cannot tell the object's albedo from the lights' common
@@ -19,11 +21,12 @@ use bssrdf_api::{
     luminance, Image, ImageValue, Light, LightSet, Mask, MaskValue, Node, NodeError, ParamSpec, Params, PortSpec,
     RunContext, Value, ValueType,
 };
+use rayon::prelude::*;
 use serde::Deserialize;
 
 use super::detect::{
     bin_by_angle, choose_lights, contour_pixels, contour_variance, direction, dot, fit_directions, interior_samples,
-    shading_fit, InteriorFit, MAX_WRAP,
+    shading_fit, InteriorFit, MAX_INTERIOR, MAX_WRAP,
 };
 use super::downscale;
 
@@ -137,6 +140,10 @@ pub struct Detection {
     pub warnings: Vec<String>,
 }
 
+/// The shapes the interior's normals are taken from (`depth_layers`' `inflation`): the
+/// ellipsoid, then flatter-topped ones; the one whose shading fits best is kept.
+const SWELLS: [f64; 3] = [1.0, 1.6, 2.5];
+
 /// Find the lights. `image` and `matte` must have the same size.
 pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, NodeError> {
     if !image.same_size(matte) {
@@ -193,40 +200,65 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
         "contour fit"
     );
 
-    let interior = interior_samples(&work, &lum, &mask);
-    if interior.len() < 16 {
-        return Err(NodeError::input(
-            "matte",
-            format!("leaves only {} interior pixels to find the zenith from; the object is too small", interior.len()),
-        ));
-    }
-    // The contour proposes up to `chosen + 1` lights; the interior's shading keeps one more
-    // only while it explains the object's shading better by `min_gain`, with every light
-    // at least `min_intensity` of the strongest and at least twice `min_separation` from
-    // the others: a silhouette of uneven thickness can make one light look like two on the
-    // contour alone.
-    let uniform = vec![1.0; interior.len()];
-    let mut best: Option<(InteriorFit, f64)> = None;
-    for contour_fit in &fits[..=chosen] {
-        let candidate = fit_directions(&interior, &contour_fit.thetas, s.max_zenith);
-        let dirs: Vec<[f64; 3]> =
-            candidate.thetas.iter().zip(&candidate.phis).map(|(t, p)| direction(*t, *p)).collect();
-        let (x, plain) = shading_fit(&interior, &uniform, &dirs, candidate.wrap, |smp| smp.lum);
-        let strongest = x[1..].iter().cloned().fold(0.0, f64::max);
-        let strong_enough = x[1..].iter().all(|a| *a >= s.min_intensity * strongest && *a > 0.0);
-        // Two lobes close together are one light whose shading the model fits imperfectly
-        // (a translucent object's softened terminator), not two lights.
-        let apart = (0..dirs.len())
-            .all(|a| (0..a).all(|b| dot(dirs[a], dirs[b]).clamp(-1.0, 1.0).acos() >= 2.0 * s.min_separation));
-        match &best {
-            None => best = Some((candidate, plain)),
-            Some((_, previous)) if strong_enough && apart && plain <= (1.0 - s.min_gain) * previous => {
-                best = Some((candidate, plain))
+    let silhouette = crate::shape::inflation::Silhouette::new(&mask);
+    let ellipsoid = silhouette.normals(1.0);
+    let fit_interior = |swell: f64, limit: usize| -> Result<(Vec<_>, InteriorFit, f64), NodeError> {
+        let swollen = if swell == 1.0 { None } else { Some(silhouette.normals(swell)) };
+        let normals = swollen.as_deref().unwrap_or(&ellipsoid);
+        let interior = interior_samples(&work, &lum, &mask, &ellipsoid, normals, limit);
+        if interior.len() < 16 {
+            return Err(NodeError::input(
+                "matte",
+                format!(
+                    "leaves only {} interior pixels to find the zenith from; the object is too small",
+                    interior.len()
+                ),
+            ));
+        }
+        // The contour proposes up to `chosen + 1` lights; the interior's shading keeps one more
+        // only while it explains the object's shading better by `min_gain`, with every light
+        // at least `min_intensity` of the strongest and at least twice `min_separation` from
+        // the others: a silhouette of uneven thickness can make one light look like two on the
+        // contour alone.
+        let uniform = vec![1.0; interior.len()];
+        let mut best: Option<(InteriorFit, f64)> = None;
+        for contour_fit in &fits[..=chosen] {
+            let candidate = fit_directions(&interior, &contour_fit.thetas, s.max_zenith);
+            let dirs: Vec<[f64; 3]> =
+                candidate.thetas.iter().zip(&candidate.phis).map(|(t, p)| direction(*t, *p)).collect();
+            let (x, plain) = shading_fit(&interior, &uniform, &dirs, candidate.wrap, |smp| smp.lum);
+            let strongest = x[1..].iter().cloned().fold(0.0, f64::max);
+            let strong_enough = x[1..].iter().all(|a| *a >= s.min_intensity * strongest && *a > 0.0);
+            // Two lobes close together are one light whose shading the model fits imperfectly
+            // (a translucent object's softened terminator), not two lights.
+            let apart = (0..dirs.len())
+                .all(|a| (0..a).all(|b| dot(dirs[a], dirs[b]).clamp(-1.0, 1.0).acos() >= 2.0 * s.min_separation));
+            match &best {
+                None => best = Some((candidate, plain)),
+                Some((_, previous)) if strong_enough && apart && plain <= (1.0 - s.min_gain) * previous => {
+                    best = Some((candidate, plain))
+                }
+                Some(_) => break,
             }
-            Some(_) => break,
+        }
+        let (fit, plain) = best.expect("at least one contour fit");
+        Ok((interior, fit, plain))
+    };
+    // The shape is chosen on a coarser lattice of samples, by independent fits in parallel
+    // (the first of the best in the list's order, whatever the scheduling), and the light
+    // is then fitted on the full lattice of that shape.
+    let trials: Vec<f64> = SWELLS
+        .par_iter()
+        .map(|&swell| fit_interior(swell, MAX_INTERIOR / 4).map(|(_, _, rss)| rss))
+        .collect::<Result<_, _>>()?;
+    let mut pick = 0;
+    for (k, rss) in trials.iter().enumerate() {
+        tracing::debug!(swell = SWELLS[k], rss, "interior fit on the coarse lattice");
+        if *rss < trials[pick] {
+            pick = k;
         }
     }
-    let (interior_fit, _) = best.expect("at least one contour fit");
+    let (interior, interior_fit, _) = fit_interior(SWELLS[pick], MAX_INTERIOR)?;
     tracing::debug!(
         lights = interior_fit.thetas.len(),
         wrap = interior_fit.wrap,
@@ -311,7 +343,8 @@ impl Node for DetectLights {
          least `min_intensity` of the strongest and `min_separation` degrees from the others); then the \
          direction of each light (zenith, and the azimuth refined) comes from a robust fit of wrapped Lambertian \
          shading plus ambient to the interior's luminance, on the normals of the matte's smooth inflation (an \
-         object as deep as it is narrow), which keeps an extra light only where the interior needs it too. Outputs unit directions towards the \
+         object as deep as it is narrow: the ellipsoid, or a flatter-topped swelling of it, a soap bar, where that \
+         explains the shading better), which keeps an extra light only where the interior needs it too. Outputs unit directions towards the \
          lights (x right, y up, z towards the camera) and relative RGB intensities, the strongest light's \
          luminance 1; one light comes out white, since a single image cannot tell the albedo from the \
          lights' common colour. Assumes distant lights, an orthographic view, a globally convex object \
@@ -322,7 +355,7 @@ impl Node for DetectLights {
     }
     fn version(&self) -> u32 {
         bssrdf_api::compose_version(
-            4,
+            5,
             &[crate::shape::inflation::VERSION, crate::shape::VERSION, crate::imageio::VERSION],
         )
     }

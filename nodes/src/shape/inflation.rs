@@ -347,21 +347,43 @@ pub(crate) fn depth_factor(aspect: f64) -> f64 {
     2.0 * (1.0 + aspect * aspect)
 }
 
-/// Unit normals of the silhouette's inflation z = sqrt(k h) (k from [`depth_factor`] of
-/// the matte's aspect), from central differences of the smooth h (0 on the background):
-/// `None` off the object.
-pub(crate) fn silhouette_normals(matte: &Mask) -> Vec<Option<[f64; 3]>> {
-    let field = poisson(matte);
-    let k = depth_factor(aspect_ratio(matte));
-    super::gradient(&field, matte, 1.0, true)
-        .into_iter()
-        .enumerate()
-        .map(|(i, g)| {
-            // z = sqrt(k h): grad z = k grad h / (2 z).
-            let z = (k * field[i]).max(1e-300).sqrt();
-            matte.data[i].then(|| super::normal_of_gradient(g.map(|d| k * d / (2.0 * z))))
-        })
-        .collect()
+/// The matte's smooth inflation h, solved once, whose normals (from central differences of
+/// h, 0 on the background) can be read for several swellings: the light detection's shapes.
+/// Swelling 1 is z = sqrt(k h), k from [`depth_factor`] of the matte's aspect.
+pub(crate) struct Silhouette<'a> {
+    matte: &'a Mask,
+    field: Vec<f64>,
+    gradient: Vec<[f64; 2]>,
+    /// z = sqrt(k h) is the ellipsoid as deep as the outline is narrow.
+    k: f64,
+}
+
+impl<'a> Silhouette<'a> {
+    pub(crate) fn new(matte: &'a Mask) -> Self {
+        let field = poisson(matte);
+        let gradient = super::gradient(&field, matte, 1.0, true);
+        Silhouette { matte, field, gradient, k: depth_factor(aspect_ratio(matte)) }
+    }
+
+    /// Unit normals of the inflation swollen by `swell` as `depth_layers`' `inflation` does:
+    /// z = Z (h / h_max)^(1 / (2 swell)), Z the depth of z = sqrt(k h) at its deepest, so 1
+    /// is the ellipsoid (z = sqrt(k h) exactly), more a flatter top with steeper sides (a
+    /// soap bar), less a cone. `None` off the object.
+    pub(crate) fn normals(&self, swell: f64) -> Vec<Option<[f64; 3]>> {
+        let h_max = self.field.iter().cloned().fold(0.0, f64::max).max(1e-300);
+        let depth = (self.k * h_max).sqrt();
+        let a = 1.0 / (2.0 * swell);
+        self.gradient
+            .iter()
+            .enumerate()
+            .map(|(i, g)| {
+                // z = Z t^a with t = h / h_max: grad z = Z a t^(a - 1) grad h / h_max.
+                let t = (self.field[i] / h_max).max(1e-300);
+                let scale = depth * a * t.powf(a - 1.0) / h_max;
+                self.matte.data[i].then(|| super::normal_of_gradient(g.map(|d| scale * d)))
+            })
+            .collect()
+    }
 }
 
 #[cfg(test)]

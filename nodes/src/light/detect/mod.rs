@@ -7,4 +7,6 @@ mod nnls;
 mod shading;
 
 pub(super) use contour::{bin_by_angle, choose_lights, contour_pixels, contour_variance};
-pub(super) use shading::{direction, dot, fit_directions, interior_samples, shading_fit, InteriorFit, MAX_WRAP};
+pub(super) use shading::{
+    direction, dot, fit_directions, interior_samples, shading_fit, InteriorFit, MAX_INTERIOR, MAX_WRAP,
+};

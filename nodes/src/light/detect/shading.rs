@@ -4,7 +4,9 @@
 //! 3. The direction of each light from the shading inside the object: the normals of the
 //!    matte's smooth inflation ([`crate::shape::inflation`]: a sphere over a disc, an
 //!    ellipsoid as deep as it is narrow over an ellipse, the same shape `depth_layers`
-//!    gives by default), and a robust (Tukey-weighted) fit of
+//!    gives by default, or one of its flatter-topped swellings where that fits the shading
+//!    better: a box-like object's flat face, shaded evenly, would otherwise be read as a
+//!    light near the view axis), and a robust (Tukey-weighted) fit of
 //!    `Y = b + sum_k a_k max(0, n . l_k + e) / (1 + e)` over the interior, with a wrap `e`
 //!    for the light that subsurface scattering carries past the terminator. Each light's
 //!    zenith starts from a scan, its azimuth from the contour, and a pattern search moves
@@ -31,17 +33,26 @@ pub(in crate::light) struct InteriorSample {
 /// Below this n_z the inflated silhouette's normals and the matte's partial pixels are unreliable.
 const MIN_DOME_NZ: f64 = 0.25;
 /// The interior fit uses at most about this many pixels, on a regular lattice.
-const MAX_INTERIOR: usize = 2500;
+pub(in crate::light) const MAX_INTERIOR: usize = 2500;
 
-pub(in crate::light) fn interior_samples(image: &Image, lum: &[f64], mask: &Mask) -> Vec<InteriorSample> {
-    let normals = crate::shape::inflation::silhouette_normals(mask);
-    let count = normals.iter().filter(|n| n.is_some_and(|n| n[2] >= MIN_DOME_NZ)).count();
-    let stride = ((count as f64 / MAX_INTERIOR as f64).sqrt().ceil() as usize).max(1);
+/// At most about `limit` samples of the interior on a regular lattice, with `normals` (of
+/// some swelling of the matte's inflation) where the ellipsoid's, `selection`, are steep
+/// enough to trust: the same pixels whatever the swelling.
+pub(in crate::light) fn interior_samples(
+    image: &Image,
+    lum: &[f64],
+    mask: &Mask,
+    selection: &[Option<[f64; 3]>],
+    normals: &[Option<[f64; 3]>],
+    limit: usize,
+) -> Vec<InteriorSample> {
+    let count = selection.iter().filter(|n| n.is_some_and(|n| n[2] >= MIN_DOME_NZ)).count();
+    let stride = ((count as f64 / limit as f64).sqrt().ceil() as usize).max(1);
     let mut out = Vec::new();
     for r in (0..mask.height).step_by(stride) {
         for c in (0..mask.width).step_by(stride) {
             let i = r * mask.width + c;
-            if let Some(n) = normals[i].filter(|n| n[2] >= MIN_DOME_NZ) {
+            if let (Some(_), Some(n)) = (selection[i].filter(|n| n[2] >= MIN_DOME_NZ), normals[i]) {
                 out.push(InteriorSample { normal: n, rgb: image.data[i].map(|v| v as f64), lum: lum[i] });
             }
         }
