@@ -138,11 +138,22 @@ pub struct Detection {
     pub factor: f64,
     /// Doubtful results, for the user.
     pub warnings: Vec<String>,
+    /// The swelling of the matte's inflation whose normals the shading fitted best
+    /// ([`SWELLS`]), which `depth_layers` takes for its `inflation` by default.
+    pub swell: f64,
 }
 
 /// The shapes the interior's normals are taken from (`depth_layers`' `inflation`): the
-/// ellipsoid, then flatter-topped ones; the one whose shading fits best is kept.
-const SWELLS: [f64; 3] = [1.0, 1.6, 2.5];
+/// ellipsoid, then flatter-topped ones. A swelling is kept only where it fits the shading
+/// better than the ellipsoid by [`SWELL_GAIN`], which is the shape assumed without evidence.
+pub(crate) const SWELLS: [f64; 3] = [1.0, 1.6, 2.5];
+const SWELL_GAIN: f64 = 0.05;
+
+/// The swelling of the matte's inflation that the image's shading supports (the light
+/// detection's choice with its default settings), for a depth estimate.
+pub(crate) fn shading_swell(image: &Image, matte: &Mask) -> Result<f64, NodeError> {
+    detect(image, matte, &Settings::default()).map(|d| d.swell)
+}
 
 /// Find the lights. `image` and `matte` must have the same size.
 pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, NodeError> {
@@ -254,7 +265,7 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
     let mut pick = 0;
     for (k, rss) in trials.iter().enumerate() {
         tracing::debug!(swell = SWELLS[k], rss, "interior fit on the coarse lattice");
-        if *rss < trials[pick] {
+        if *rss < trials[pick] && *rss < (1.0 - SWELL_GAIN) * trials[0] {
             pick = k;
         }
     }
@@ -323,6 +334,7 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
     }
     Ok(Detection {
         warnings,
+        swell: SWELLS[pick],
         lights: LightSet { lights },
         contour_residuals,
         contour_samples: pixels.len(),

@@ -42,6 +42,7 @@ use serde::Deserialize;
 
 use super::bilateral::bilateral;
 use super::inflation;
+use crate::light::detect_lights::DetectLights;
 
 pub struct DepthLayers;
 
@@ -60,7 +61,9 @@ impl P {
     fn check(&self) -> Result<(), NodeError> {
         super::positive_up_to("sigma_spatial", self.sigma_spatial, 1.0)?;
         super::positive_up_to("sigma_intensity", self.sigma_intensity, 10.0)?;
-        super::in_range("inflation", self.inflation, 0.05, 20.0)?;
+        if self.inflation != 0.0 {
+            super::in_range("inflation", self.inflation, 0.05, 20.0)?;
+        }
         super::in_range("shading", self.shading, 0.0, 1.0)?;
         super::positive_up_to("base_weight", self.base_weight, 10.0)?;
         super::in_range("detail_weight", self.detail_weight, 0.0, 10.0)?;
@@ -205,7 +208,9 @@ impl Node for DepthLayers {
          layer and a detail layer; the silhouette is inflated smoothly (the square root of the Poisson solution \
          -lap h = 1 on the matte, exact for a sphere and for an ellipsoid as deep as its outline is narrow, with no \
          crease along the medial axis), B = t^(1 / (2 inflation)) with t = h / max h tilted by the normalised base \
-         (`shading`), so the silhouette lies on z = 0 and the interior bulges; the depth is depth_scale D B (1 + \
+         (`shading`), so the silhouette lies on z = 0 and the interior bulges; by default the inflation is \
+         chosen from the shading, the ellipsoid's (1) unless a flatter-topped one (1.6, 2.5) fits the light \
+         detection's shading model clearly better; the depth is depth_scale D B (1 + \
          detail_weight / base_weight detail), D the depth of an object as deep as its outline's minor axis, with the \
          luminance signal reversed if needed to keep the object globally convex (the bas-relief ambiguity). Normals \
          come from the smooth fields by the chain rule. Assumes an orthographic view, a globally convex object as \
@@ -215,8 +220,8 @@ impl Node for DepthLayers {
 
     fn version(&self) -> u32 {
         bssrdf_api::compose_version(
-            3,
-            &[crate::shape::inflation::VERSION, crate::shape::VERSION, crate::imageio::VERSION],
+            4,
+            &[crate::shape::inflation::VERSION, crate::shape::VERSION, crate::imageio::VERSION, DetectLights.version()],
         )
     }
 
@@ -253,9 +258,11 @@ impl Node for DepthLayers {
             ),
             ParamSpec::float(
                 "inflation",
-                1.0,
+                0.0,
                 "exponent of the inflation curve B = t^(1 / (2 inflation)): 1 = the square root of the Poisson \
-                 inflation (a disc becomes a hemisphere), larger = more swollen, 0.5 = parabolic",
+                 inflation (a disc becomes a hemisphere), larger = more swollen (towards a box), 0.5 = parabolic; 0 \
+                 (the default) = chosen from the shading as `detect_lights` chooses its normals: 1 unless 1.6 or 2.5 \
+                 explains the shading clearly better (1 without an image)",
             ),
             ParamSpec::float(
                 "shading",
@@ -292,7 +299,27 @@ impl Node for DepthLayers {
             // Without a photograph every pixel looks the same: the silhouette decides alone.
             None => Image::filled(matte.width, matte.height, [1.0; 3]),
         };
+        let mut p = p;
+        let mut unchosen = None;
+        if p.inflation == 0.0 {
+            p.inflation = 1.0;
+            if ctx.optional_input::<ImageValue>("image")?.is_some() {
+                match crate::light::detect_lights::shading_swell(&image, matte) {
+                    Ok(swell) => p.inflation = swell,
+                    Err(e) => unchosen = Some(e.message),
+                }
+            }
+            tracing::debug!(inflation = p.inflation, "inflation chosen from the shading");
+        }
+        // The estimate checks the inputs first: its errors name them better than the shading
+        // fit's.
         let est = estimate(&image, matte, &p)?;
+        if let Some(why) = unchosen {
+            ctx.warn(format!(
+                "the inflation could not be chosen from the shading ({why}), so the ellipsoid's (1) is used; set \
+                 `inflation` to choose it"
+            ));
+        }
         let pixel_size = 1.0 / est.width_px as f64;
         let surface = Surface::mirrored(DistanceUnit::ObjectWidth, pixel_size, matte.clone(), est.depth, est.normals);
         Ok(Outputs::from([("surface".to_string(), Value::Surface(surface))]))
@@ -304,8 +331,9 @@ mod tests {
     use super::super::testing::*;
     use super::*;
 
+    /// The defaults with the inflation the node would choose for a shading-free sphere.
     fn defaults() -> P {
-        super::super::decode::<P>(&params(&DepthLayers, &[])).unwrap()
+        P { inflation: 1.0, ..super::super::decode::<P>(&params(&DepthLayers, &[])).unwrap() }
     }
 
     fn inputs(image: &Image, matte: &Mask) -> Vec<(&'static str, Value)> {
@@ -506,7 +534,7 @@ mod tests {
         for (name, v) in [
             ("sigma_spatial", 0.0),
             ("sigma_intensity", -1.0),
-            ("inflation", 0.0),
+            ("inflation", 0.01),
             ("shading", 1.5),
             ("detail_weight", -0.1),
             ("depth_scale", f64::NAN),
@@ -523,5 +551,58 @@ mod tests {
             let est = estimate(&img, &m, &defaults()).unwrap();
             assert!(pearson(&est.depth, &truth, &m) > 0.95);
         }
+    }
+
+    /// By default the inflation follows the shading: a soap bar (a superellipsoid of
+    /// exponent 4, as deep as it is narrow) rendered in marble under a key light comes out
+    /// flatter-topped and closer to its true depth than the ellipsoid's inflation makes it,
+    /// and a sphere keeps the ellipsoid's.
+    #[test]
+    fn the_inflation_follows_the_shading() {
+        use crate::render::{analytic_surface::AnalyticSurface, dipole_profile::DipoleProfile, render::Render};
+        use crate::testing::{string, vec3};
+        let key = Value::LightSet(crate::pairs::testing::key_light());
+        let material = run(&DipoleProfile, &[("material", string("marble"))], vec![]).unwrap();
+        let depth_error = |shape: &str, radii: [f64; 3], inflation: f64| {
+            let geometry = run(
+                &AnalyticSurface,
+                &[("shape", string(shape)), ("radii", vec3(radii)), ("exponent", num(4.0))],
+                vec![],
+            )
+            .unwrap();
+            let image = run(
+                &Render,
+                &[],
+                vec![
+                    ("profile", material["profile"].clone()),
+                    ("surface", geometry["surface"].clone()),
+                    ("lights", key.clone()),
+                ],
+            )
+            .unwrap();
+            let estimate = run(
+                &DepthLayers,
+                &[("inflation", num(inflation))],
+                vec![("image", image["image"].clone()), ("matte", geometry["matte"].clone())],
+            )
+            .unwrap();
+            let (Value::Surface(truth), Value::Surface(est)) = (&geometry["surface"], &estimate["surface"]) else {
+                panic!("surfaces")
+            };
+            // Both in mm (the estimate is in object widths), compared after an offset.
+            let width_mm = truth.pixel_size / est.pixel_size;
+            let pixels: Vec<usize> = (0..truth.mask.len()).filter(|&p| truth.mask.data[p]).collect();
+            let d: Vec<f64> = pixels
+                .iter()
+                .map(|&p| est.front_depth.data[p] as f64 * width_mm - truth.front_depth.data[p] as f64)
+                .collect();
+            let mean = d.iter().sum::<f64>() / d.len() as f64;
+            (d.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt() / width_mm
+        };
+        let soap = [12.0, 8.0, 8.0];
+        let (chosen, ellipsoid) = (depth_error("superellipsoid", soap, 0.0), depth_error("superellipsoid", soap, 1.0));
+        assert!(chosen < 0.7 * ellipsoid, "soap bar: depth error {chosen} of the width, {ellipsoid} with inflation 1");
+        let sphere = [9.0, 9.0, 9.0];
+        assert_eq!(depth_error("sphere", sphere, 0.0), depth_error("sphere", sphere, 1.0));
     }
 }
