@@ -152,11 +152,34 @@ const SWELL_GAIN: f64 = 0.05;
 /// The swelling of the matte's inflation that the image's shading supports (the light
 /// detection's choice with its default settings), for a depth estimate.
 pub(crate) fn shading_swell(image: &Image, matte: &Mask) -> Result<f64, NodeError> {
-    detect(image, matte, &Settings::default()).map(|d| d.swell)
+    match run_detection(image, matte, &Settings::default(), Until::Swell)? {
+        Found::Swell(swell) => Ok(swell),
+        Found::Lights(d) => Ok(d.swell),
+    }
 }
 
 /// Find the lights. `image` and `matte` must have the same size.
 pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, NodeError> {
+    match run_detection(image, matte, s, Until::Lights)? {
+        Found::Lights(d) => Ok(d),
+        Found::Swell(_) => unreachable!("the detection runs to the lights"),
+    }
+}
+
+/// How far [`run_detection`] goes.
+#[derive(Clone, Copy, PartialEq)]
+enum Until {
+    /// The inflation's swelling only, all a depth estimate needs.
+    Swell,
+    Lights,
+}
+
+enum Found {
+    Swell(f64),
+    Lights(Detection),
+}
+
+fn run_detection(image: &Image, matte: &Mask, s: &Settings, until: Until) -> Result<Found, NodeError> {
     if !image.same_size(matte) {
         return Err(NodeError::input(
             "matte",
@@ -269,6 +292,9 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
             pick = k;
         }
     }
+    if until == Until::Swell {
+        return Ok(Found::Swell(SWELLS[pick]));
+    }
     let (interior, interior_fit, _) = fit_interior(SWELLS[pick], MAX_INTERIOR)?;
     tracing::debug!(
         lights = interior_fit.thetas.len(),
@@ -332,7 +358,7 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
              translucent object, so the light's zenith is uncertain"
         ));
     }
-    Ok(Detection {
+    Ok(Found::Lights(Detection {
         warnings,
         swell: SWELLS[pick],
         lights: LightSet { lights },
@@ -340,7 +366,7 @@ pub fn detect(image: &Image, matte: &Mask, s: &Settings) -> Result<Detection, No
         contour_samples: pixels.len(),
         interior_samples: interior.len(),
         factor,
-    })
+    }))
 }
 
 impl Node for DetectLights {
