@@ -26,7 +26,7 @@ use serde::Deserialize;
 
 use super::detect::{
     bin_by_angle, choose_lights, contour_pixels, contour_variance, direction, dot, fit_directions, interior_samples,
-    shading_fit, InteriorFit, MAX_INTERIOR, MAX_WRAP,
+    shading_fit, InteriorFit, Signal, MAX_INTERIOR, MAX_WRAP,
 };
 use super::downscale;
 
@@ -149,6 +149,34 @@ pub struct Detection {
 pub(crate) const SWELLS: [f64; 3] = [1.0, 1.6, 2.5];
 const SWELL_GAIN: f64 = 0.05;
 
+/// Per working pixel and channel, whether the value is clipped: a channel whose largest
+/// value on the object is shared by a plateau of pixels (at least [`CLIP_PLATEAU`] of them,
+/// within [`CLIP_AT_MAX`] of it) was cut off there by the camera or an 8-bit encoding, and
+/// every pixel near that value ([`CLIP_NEAR`]: the working image averages clipped and
+/// unclipped source pixels) holds only a lower bound. A smooth HDR maximum is no plateau.
+fn clipped_channels(work: &Image, mask: &Mask) -> Vec<[bool; 3]> {
+    let object: Vec<usize> = (0..mask.data.len()).filter(|&i| mask.data[i]).collect();
+    // Per channel, the value from which on it is clipped (infinity where it is not).
+    let limits: [f64; 3] = std::array::from_fn(|c| {
+        let top = object.iter().map(|&i| work.data[i][c] as f64).fold(0.0, f64::max);
+        let at_top = object.iter().filter(|&&i| work.data[i][c] as f64 >= top * (1.0 - CLIP_AT_MAX)).count();
+        if top > 0.0 && at_top as f64 >= CLIP_PLATEAU * object.len() as f64 {
+            top * (1.0 - CLIP_NEAR)
+        } else {
+            f64::INFINITY
+        }
+    });
+    let mut clipped = vec![[false; 3]; mask.data.len()];
+    for &i in &object {
+        clipped[i] = std::array::from_fn(|c| work.data[i][c] as f64 >= limits[c]);
+    }
+    clipped
+}
+
+const CLIP_PLATEAU: f64 = 0.01;
+const CLIP_AT_MAX: f64 = 1e-3;
+const CLIP_NEAR: f64 = 0.03;
+
 /// The swelling of the matte's inflation that the image's shading supports (the light
 /// detection's choice with its default settings), for a depth estimate.
 pub(crate) fn shading_swell(image: &Image, matte: &Mask) -> Result<f64, NodeError> {
@@ -234,12 +262,13 @@ fn run_detection(image: &Image, matte: &Mask, s: &Settings, until: Until) -> Res
         "contour fit"
     );
 
+    let clipped = clipped_channels(&work, &mask);
     let silhouette = crate::shape::inflation::Silhouette::new(&mask);
     let ellipsoid = silhouette.normals(1.0);
     let fit_interior = |swell: f64, limit: usize| -> Result<(Vec<_>, InteriorFit, f64), NodeError> {
         let swollen = if swell == 1.0 { None } else { Some(silhouette.normals(swell)) };
         let normals = swollen.as_deref().unwrap_or(&ellipsoid);
-        let interior = interior_samples(&work, &lum, &mask, &ellipsoid, normals, limit);
+        let interior = interior_samples(&work, &lum, &mask, &ellipsoid, normals, &clipped, limit);
         if interior.len() < 16 {
             return Err(NodeError::input(
                 "matte",
@@ -260,7 +289,7 @@ fn run_detection(image: &Image, matte: &Mask, s: &Settings, until: Until) -> Res
             let candidate = fit_directions(&interior, &contour_fit.thetas, s.max_zenith);
             let dirs: Vec<[f64; 3]> =
                 candidate.thetas.iter().zip(&candidate.phis).map(|(t, p)| direction(*t, *p)).collect();
-            let (x, plain) = shading_fit(&interior, &uniform, &dirs, candidate.wrap, |smp| smp.lum);
+            let (x, plain) = shading_fit(&interior, &uniform, &dirs, candidate.wrap, Signal::Luminance);
             let strongest = x[1..].iter().cloned().fold(0.0, f64::max);
             let strong_enough = x[1..].iter().all(|a| *a >= s.min_intensity * strongest && *a > 0.0);
             // Two lobes close together are one light whose shading the model fits imperfectly
@@ -307,8 +336,8 @@ fn run_detection(image: &Image, matte: &Mask, s: &Settings, until: Until) -> Res
     let dirs: Vec<[f64; 3]> =
         interior_fit.thetas.iter().zip(&interior_fit.phis).map(|(t, p)| direction(*t, *p)).collect();
     let per_channel: Vec<Vec<f64>> =
-        (0..3).map(|ch| shading_fit(&interior, weights, &dirs, wrap, |smp| smp.rgb[ch]).0[1..].to_vec()).collect();
-    let lum_amps = shading_fit(&interior, weights, &dirs, wrap, |smp| smp.lum).0[1..].to_vec();
+        (0..3).map(|ch| shading_fit(&interior, weights, &dirs, wrap, Signal::Channel(ch)).0[1..].to_vec()).collect();
+    let lum_amps = shading_fit(&interior, weights, &dirs, wrap, Signal::Luminance).0[1..].to_vec();
     let mut lights: Vec<Light> = dirs
         .iter()
         .enumerate()
@@ -387,13 +416,15 @@ impl Node for DetectLights {
          luminance 1; one light comes out white, since a single image cannot tell the albedo from the \
          lights' common colour. Assumes distant lights, an orthographic view, a globally convex object \
          surrounded by background, and diffuse shading: the wrap and ambient terms absorb the softening and \
-         the lit shadow side of subsurface scattering, and the robust fit ignores highlights. The object is \
+         the lit shadow side of subsurface scattering, and the robust fit ignores highlights. A channel clipped \
+         on a plateau of pixels (an 8-bit photo of a saturated or overexposed object) is fitted there as a lower \
+         bound. The object is \
          first box-filtered to at most `resolution` pixels across, so the fits cost the same for any \
          photograph."
     }
     fn version(&self) -> u32 {
         bssrdf_api::compose_version(
-            5,
+            6,
             &[crate::shape::inflation::VERSION, crate::shape::VERSION, crate::imageio::VERSION],
         )
     }
@@ -514,6 +545,28 @@ mod tests {
         match &out["lights"] {
             Value::LightSet(l) => l,
             v => panic!("{:?}", v.value_type()),
+        }
+    }
+
+    /// An image clipped as an 8-bit photo can be gives about the light of the unclipped
+    /// image: the clipped values are fitted as lower bounds. Red clipped at a third of its
+    /// peak (a saturated object) moves the light by under 2 degrees; every channel clipped at
+    /// half its peak (an overexposed photo, flat over much of the lit side) by under 8 (13
+    /// when the clipped values are fitted as values).
+    #[test]
+    fn clipping_barely_moves_the_light() {
+        let truth = direction(70f64.to_radians(), 55f64.to_radians());
+        let (image, matte) = lambertian_sphere(160, &[(truth, 1.0)]);
+        let light = |image: &Image| detect(image, &matte, &Settings::default()).unwrap().lights.lights[0].direction;
+        let unclipped = light(&image);
+        let peak: [f32; 3] = std::array::from_fn(|c| image.data.iter().map(|p| p[c]).fold(0.0, f32::max));
+        for (levels, bound) in [([1.0 / 3.0, 1.0, 1.0], 2.0), ([0.5, 0.5, 0.5], 8.0)] {
+            let mut clipped = image.clone();
+            clipped.data.iter_mut().for_each(|p| *p = std::array::from_fn(|c| p[c].min(peak[c] * levels[c])));
+            let flat = matte.data.iter().zip(&clipped.data).filter(|(&m, p)| m && p[0] >= peak[0] * levels[0]).count();
+            assert!(flat as f64 > 0.2 * matte.data.iter().filter(|&&m| m).count() as f64);
+            let moved = angle_deg(light(&clipped), unclipped);
+            assert!(moved < bound, "clipped at {levels:?} of the peak: the light moved {moved} degrees");
         }
     }
 

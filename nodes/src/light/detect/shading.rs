@@ -28,6 +28,33 @@ pub(in crate::light) struct InteriorSample {
     normal: [f64; 3],
     pub(in crate::light) rgb: [f64; 3],
     pub(in crate::light) lum: f64,
+    /// Per channel, whether the value is clipped: the truth is at least the value read.
+    clipped: [bool; 3],
+}
+
+/// What a shading fit reads of each sample.
+#[derive(Clone, Copy, Debug)]
+pub(in crate::light) enum Signal {
+    Luminance,
+    Channel(usize),
+}
+
+impl InteriorSample {
+    /// The value and whether it is only a lower bound of the truth (clipped).
+    fn read(&self, signal: Signal) -> (f64, bool) {
+        match signal {
+            Signal::Luminance => (self.lum, self.clipped.iter().any(|&c| c)),
+            Signal::Channel(c) => (self.rgb[c], self.clipped[c]),
+        }
+    }
+
+    /// The residual of a model value: a clipped value below the model is no error.
+    fn residual(&self, signal: Signal, model: f64) -> f64 {
+        match self.read(signal) {
+            (value, true) if model >= value => 0.0,
+            (value, _) => value - model,
+        }
+    }
 }
 
 /// Below this n_z the inflated silhouette's normals and the matte's partial pixels are unreliable.
@@ -44,6 +71,7 @@ pub(in crate::light) fn interior_samples(
     mask: &Mask,
     selection: &[Option<[f64; 3]>],
     normals: &[Option<[f64; 3]>],
+    clipped: &[[bool; 3]],
     limit: usize,
 ) -> Vec<InteriorSample> {
     let count = selection.iter().filter(|n| n.is_some_and(|n| n[2] >= MIN_DOME_NZ)).count();
@@ -53,7 +81,8 @@ pub(in crate::light) fn interior_samples(
         for c in (0..mask.width).step_by(stride) {
             let i = r * mask.width + c;
             if let (Some(_), Some(n)) = (selection[i].filter(|n| n[2] >= MIN_DOME_NZ), normals[i]) {
-                out.push(InteriorSample { normal: n, rgb: image.data[i].map(|v| v as f64), lum: lum[i] });
+                let rgb = image.data[i].map(|v| v as f64);
+                out.push(InteriorSample { normal: n, rgb, lum: lum[i], clipped: clipped[i] });
             }
         }
     }
@@ -68,23 +97,54 @@ pub(in crate::light) fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-/// The interior's shading model for one channel: `value ~ b + sum_k a_k wrapped(n . l_k)`,
+/// The interior's shading model for one signal: `value ~ b + sum_k a_k wrapped(n . l_k)`,
 /// fitted with non-negative b and a_k; returns (b, a_1, ...) and the weighted rss.
+///
+/// A clipped value only bounds the truth from below, so the model may exceed it: after the
+/// first fit, the clipped samples it already exceeds are left out and the fit is made again,
+/// a one-step approximation of the censored least squares. Without clipped samples that is
+/// the plain fit.
 pub(in crate::light) fn shading_fit(
     samples: &[InteriorSample],
     weights: &[f64],
     dirs: &[[f64; 3]],
     wrap: f64,
-    value: impl Fn(&InteriorSample) -> f64,
+    signal: Signal,
 ) -> (Vec<f64>, f64) {
-    solve_nonneg(dirs.len() + 1, samples.len(), |s, f| {
-        let smp = &samples[s];
-        f[0] = 1.0;
-        for (k, d) in dirs.iter().enumerate() {
-            f[k + 1] = wrapped(dot(smp.normal, *d), wrap);
-        }
-        (value(smp), weights[s])
-    })
+    let fit = |weights: &[f64]| {
+        solve_nonneg(dirs.len() + 1, samples.len(), |s, f| {
+            let smp = &samples[s];
+            f[0] = 1.0;
+            for (k, d) in dirs.iter().enumerate() {
+                f[k + 1] = wrapped(dot(smp.normal, *d), wrap);
+            }
+            (smp.read(signal).0, weights[s])
+        })
+    };
+    let first = fit(weights);
+    if !samples.iter().any(|smp| smp.read(signal).1) {
+        return first;
+    }
+    let x = &first.0;
+    let kept: Vec<f64> = samples
+        .iter()
+        .zip(weights)
+        .map(
+            |(smp, &w)| {
+                if smp.residual(signal, model(smp, dirs, wrap, x)) == 0.0 && smp.read(signal).1 {
+                    0.0
+                } else {
+                    w
+                }
+            },
+        )
+        .collect();
+    fit(&kept)
+}
+
+/// The shading model's value at a sample, for coefficients (b, a_1, ...).
+fn model(smp: &InteriorSample, dirs: &[[f64; 3]], wrap: f64, x: &[f64]) -> f64 {
+    x[0] + dirs.iter().zip(&x[1..]).map(|(d, a)| a * wrapped(dot(smp.normal, *d), wrap)).sum::<f64>()
 }
 
 /// The clamped cosine widened by `wrap`: subsurface light reaches past the terminator.
@@ -112,7 +172,7 @@ pub(in crate::light) fn fit_directions(samples: &[InteriorSample], thetas: &[f64
     let k = thetas.len();
     let rss_at = |p: &[f64], weights: &[f64]| {
         let dirs: Vec<[f64; 3]> = (0..k).map(|j| direction(p[2 * j], p[2 * j + 1])).collect();
-        shading_fit(samples, weights, &dirs, p[2 * k], |s| s.lum).1
+        shading_fit(samples, weights, &dirs, p[2 * k], Signal::Luminance).1
     };
     let mut weights = vec![1.0; samples.len()];
     // Start: the contour's azimuths, each zenith from a scan with the others at 45 degrees.
@@ -179,15 +239,9 @@ pub(in crate::light) fn fit_directions(samples: &[InteriorSample], thetas: &[f64
         // Tukey's biweight on the residuals: highlights and fireflies stop pulling the fit.
         let dirs: Vec<[f64; 3]> = (0..k).map(|j| direction(params[2 * j], params[2 * j + 1])).collect();
         let wrap = params[2 * k];
-        let (x, _) = shading_fit(samples, &weights, &dirs, wrap, |s| s.lum);
-        let residuals: Vec<f64> = samples
-            .iter()
-            .map(|s| {
-                let model =
-                    x[0] + dirs.iter().zip(&x[1..]).map(|(d, a)| a * wrapped(dot(s.normal, *d), wrap)).sum::<f64>();
-                s.lum - model
-            })
-            .collect();
+        let (x, _) = shading_fit(samples, &weights, &dirs, wrap, Signal::Luminance);
+        let residuals: Vec<f64> =
+            samples.iter().map(|s| s.residual(Signal::Luminance, model(s, &dirs, wrap, &x))).collect();
         let mut abs: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
         abs.sort_by(f64::total_cmp);
         let sigma = 1.4826 * abs[abs.len() / 2];
