@@ -432,21 +432,21 @@ impl<'a> Coordinator<'a> {
         if let Some(bar) = &self.overall {
             bar.inc_length(1);
         }
-        let spinner = self.multi.as_ref().map(|m| NodeBar::new(m, &format!("`{}` ({})", node.id, node.kind.kind())));
+        let node_bar = self.multi.as_ref().map(|m| NodeBar::new(m, &format!("`{}` ({})", node.id, node.kind.kind())));
         let (store, key, print) = (self.store, self.keys[i].expect("keyed"), self.prints[i].clone());
         let tx = tx.clone();
         self.in_flight += 1;
         scope.spawn(move |_| {
             let t = Instant::now();
             let ctx = RunContext::new(&node.id, &node.params, &inputs).with_upstream_warnings(&shown);
-            let ctx = match &spinner {
+            let ctx = match &node_bar {
                 Some(bar) => ctx.with_progress(bar),
                 None => ctx,
             };
             let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| node.kind.run(&ctx)));
             let own = ctx.into_warnings();
             let seconds = t.elapsed().as_secs_f64();
-            if let Some(bar) = spinner {
+            if let Some(bar) = node_bar {
                 bar.bar.finish_and_clear();
             }
             let label = format!("`{}` ({})", node.id, node.kind.kind());

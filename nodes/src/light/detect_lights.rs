@@ -146,7 +146,7 @@ pub struct Detection {
 /// The shapes the interior's normals are taken from (`depth_layers`' `inflation`): the
 /// ellipsoid, then flatter-topped ones. A swelling is kept only where it fits the shading
 /// better than the ellipsoid by [`SWELL_GAIN`], which is the shape assumed without evidence.
-pub(crate) const SWELLS: [f64; 3] = [1.0, 1.6, 2.5];
+const SWELLS: [f64; 3] = [1.0, 1.6, 2.5];
 const SWELL_GAIN: f64 = 0.05;
 
 /// Per working pixel and channel, whether the value is clipped: a channel whose largest

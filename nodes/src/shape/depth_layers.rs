@@ -291,19 +291,19 @@ impl Node for DepthLayers {
     }
 
     fn run(&self, ctx: &RunContext) -> Result<Outputs, NodeError> {
-        let p: P = ctx.params()?;
+        let mut p: P = ctx.params()?;
         p.check()?;
         let matte = &ctx.input::<MaskValue>("matte")?.0;
-        let image = match ctx.optional_input::<ImageValue>("image")? {
+        let photo = ctx.optional_input::<ImageValue>("image")?;
+        let image = match photo {
             Some(image) => image.0.clone(),
             // Without a photograph every pixel looks the same: the silhouette decides alone.
             None => Image::filled(matte.width, matte.height, [1.0; 3]),
         };
-        let mut p = p;
         let mut unchosen = None;
         if p.inflation == 0.0 {
             p.inflation = 1.0;
-            if ctx.optional_input::<ImageValue>("image")?.is_some() {
+            if photo.is_some() {
                 match crate::light::detect_lights::shading_swell(&image, matte) {
                     Ok(swell) => p.inflation = swell,
                     Err(e) => unchosen = Some(e.message),

@@ -129,15 +129,10 @@ pub(in crate::light) fn shading_fit(
     let kept: Vec<f64> = samples
         .iter()
         .zip(weights)
-        .map(
-            |(smp, &w)| {
-                if smp.residual(signal, model(smp, dirs, wrap, x)) == 0.0 && smp.read(signal).1 {
-                    0.0
-                } else {
-                    w
-                }
-            },
-        )
+        .map(|(smp, &w)| match smp.read(signal) {
+            (value, true) if model(smp, dirs, wrap, x) >= value => 0.0,
+            _ => w,
+        })
         .collect();
     fit(&kept)
 }
