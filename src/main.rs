@@ -137,14 +137,17 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     // -v and -vv raise the level of the project's crates only (the engine, whose target is
     // `bssrdf` as is the binary's, the node kinds and their API), not of the libraries
-    // below them; RUST_LOG, when set, says everything itself.
+    // below them; RUST_LOG, when set, says everything itself. What a `command` node's program
+    // prints (target `command`) is shown at every level, as a build tool shows its steps'.
     let level = match cli.verbose {
         0 => "warn",
         1 => "debug",
         _ => "trace",
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new(format!("warn,bssrdf={level},bssrdf_nodes={level},bssrdf_api={level}"))
+        tracing_subscriber::EnvFilter::new(format!(
+            "warn,command=info,bssrdf={level},bssrdf_nodes={level},bssrdf_api={level}"
+        ))
     });
     // Colour only for a person at a terminal: a log redirected to a file or read by another
     // program gets no escape codes (warnings and errors are printed plain either way).

@@ -625,8 +625,8 @@ impl<'a> Coordinator<'a> {
 
 /// A node must produce every declared output, each of its declared type.
 fn check_outputs(node: &crate::validate::PlanNode, outputs: StoredOutputs) -> Result<StoredOutputs, String> {
-    for spec in node.kind.outputs() {
-        match outputs.get(spec.name) {
+    for spec in &node.ports.outputs {
+        match outputs.get(spec.name.as_ref()) {
             None => {
                 return Err(format!(
                     "node `{}` ({}) did not produce its output `{}`",

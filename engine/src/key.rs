@@ -8,7 +8,7 @@
 //! | the kind's name | two kinds with equal parameters compute different things |
 //! | the kind's code version | bumped when a kind's output changes for the same inputs |
 //! | every parameter, defaults included, in canonical RON sorted by name | a changed default changes the result as surely as a changed graph |
-//! | for a `path` parameter, the blake3 of the file's bytes (of every file, by relative name, for a folder) instead of the path; for a `folder` parameter, of the files the kind declares it reads only | moving or touching a file must not rerun anything; editing it must; a file the node never reads (notes beside a capture) must not |
+//! | for a `path` parameter, the blake3 of the file's bytes (of every file, by relative name, for a folder) instead of the path, and for a path list of each file in order; for a `folder` parameter, of the files the kind declares it reads only | moving or touching a file must not rerun anything; editing it must; a file the node never reads (notes beside a capture) must not |
 //! | for each connected input port, sorted: the port's name and the **digest of the value** it reads ([`value_digest`]) | a node reruns exactly when a value it reads changed: when an upstream node reruns and yields the same value, everything below it stays cached (early cutoff) |
 //! | only for a kind that reads upstream warnings (`Node::reads_upstream_warnings`, e.g. `save_report`): its own id, then the id and key of every upstream node in topological order | the warnings it is shown name their nodes, and so may its output; the messages follow from the upstream keys, the ids and their order do not |
 //!
@@ -123,6 +123,10 @@ pub fn path_param_text(value: &ron::Value, reads: Option<&[&str]>) -> String {
             Some(names) if Path::new(s).is_dir() => format!("files:{}", files_hash(Path::new(s), names)),
             _ => format!("file:{}", content_hash(Path::new(s))),
         },
+        // A list of files: each hashed in order.
+        ron::Value::Seq(items) => {
+            format!("[{}]", items.iter().map(|v| path_param_text(v, reads)).collect::<Vec<_>>().join(","))
+        }
         _ => "file:none".to_string(),
     }
 }

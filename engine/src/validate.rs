@@ -9,7 +9,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use bssrdf_api::{Node, ParamType, Params, Registry, ValueType};
+use bssrdf_api::{Node, ParamType, Params, Ports, Registry, ValueType};
 use petgraph::graph::{DiGraph, NodeIndex};
 
 use crate::diagnostics::{Diagnostic, Diagnostics};
@@ -45,6 +45,8 @@ pub struct PlanNode {
     pub path_params: Vec<PathParam>,
     /// Input port -> (upstream node index, upstream output port).
     pub inputs: BTreeMap<String, (usize, String)>,
+    /// Its ports, as its kind declares them for these parameters ([`Node::ports`]).
+    pub ports: Ports,
 }
 
 impl Plan {
@@ -130,14 +132,28 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
             };
             match checked {
                 Ok(mut value) => {
-                    if let (ParamType::Path | ParamType::Folder(_), ron::Value::String(s)) = (&spec.ty, &value) {
-                        if !s.is_empty() {
-                            let base = match decl.origin {
-                                Origin::File => &graph_dir,
-                                Origin::CommandLine => cwd,
-                            };
-                            value = ron::Value::String(base.join(s).display().to_string());
+                    let base = match decl.origin {
+                        Origin::File => &graph_dir,
+                        Origin::CommandLine => cwd,
+                    };
+                    let resolve = |s: &str| match s.is_empty() {
+                        true => ron::Value::String(String::new()),
+                        false => ron::Value::String(base.join(s).display().to_string()),
+                    };
+                    match (&spec.ty, &value) {
+                        (ParamType::Path | ParamType::Folder(_), ron::Value::String(s)) => value = resolve(s),
+                        (ParamType::PathList, ron::Value::Seq(items)) => {
+                            value = ron::Value::Seq(
+                                items
+                                    .iter()
+                                    .map(|v| match v {
+                                        ron::Value::String(s) => resolve(s),
+                                        other => other.clone(),
+                                    })
+                                    .collect(),
+                            )
                         }
+                        _ => {}
                     }
                     params.values.insert(name.clone(), value);
                 }
@@ -145,45 +161,57 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
             }
         }
         // Defaults of path parameters given in no file are resolved like file values.
-        if let Err(e) = kind.check_params(&params) {
+        let checked = kind.check_params(&params);
+        if let Err(e) = &checked {
             diags.push(err(doc.pos(n.index, Some("params"), None), format!("node `{}` ({}): {e}", n.id, n.kind)));
         }
         let path_params = specs
             .iter()
             .filter_map(|s| match s.ty {
-                ParamType::Path => Some(PathParam { name: s.name.to_string(), reads: None }),
+                ParamType::Path | ParamType::PathList => Some(PathParam { name: s.name.to_string(), reads: None }),
                 ParamType::Folder(reads) => Some(PathParam { name: s.name.to_string(), reads: Some(reads) }),
                 _ => None,
             })
             .collect();
-        planned.push((n, kind.clone(), params, path_params));
+        // Ports that parameters declare are only read from parameters that passed their check.
+        let ports = match checked {
+            Ok(()) => kind.ports(&params).unwrap_or_else(|e| {
+                diags.push(err(doc.pos(n.index, Some("params"), None), format!("node `{}` ({}): {e}", n.id, n.kind)));
+                Ports { inputs: kind.inputs(), outputs: kind.outputs() }
+            }),
+            Err(_) => Ports { inputs: kind.inputs(), outputs: kind.outputs() },
+        };
+        planned.push((n, kind.clone(), params, path_params, ports));
     }
 
     // Ports and connections.
+    let mut outputs_of: Vec<Option<Vec<bssrdf_api::PortSpec>>> = vec![None; doc.nodes.len()];
+    for (n, _, _, _, ports) in &planned {
+        outputs_of[n.index] = Some(ports.outputs.clone());
+    }
     let output_type = |node: usize, port: &str| -> Result<ValueType, String> {
         let decl = &doc.nodes[node];
-        let kind = kinds[node].as_ref().ok_or_else(|| format!("node `{}` has an unknown kind", decl.id))?;
-        let outs = kind.outputs();
+        let outs = outputs_of[node].as_ref().ok_or_else(|| format!("node `{}` has an unknown kind", decl.id))?;
         outs.iter().find(|p| p.name == port).map(|p| p.ty).ok_or_else(|| {
-            let names = outs.iter().map(|p| p.name).collect::<Vec<_>>().join(", ");
+            let names = outs.iter().map(|p| p.name.as_ref()).collect::<Vec<_>>().join(", ");
             format!("node `{}` ({}) has no output `{port}`; its outputs are: {names}", decl.id, decl.kind)
         })
     };
     let mut edges: Vec<(usize, usize)> = Vec::new();
     let mut nodes = Vec::new();
-    for (n, kind, params, path_params) in planned {
-        let in_specs = kind.inputs();
+    for (n, kind, params, path_params, ports) in planned {
+        let in_specs = ports.inputs.clone();
         let mut inputs = BTreeMap::new();
         for (port, reference) in &n.inputs {
             let pos = doc.pos(n.index, Some("inputs"), Some(port));
-            let Some(spec) = in_specs.iter().find(|p| p.name == port) else {
+            let Some(spec) = in_specs.iter().find(|p| p.name == port.as_str()) else {
                 if n.swapped_from.is_some() {
                     // `--swap` keeps the connections the new kind can use; a known light has
                     // no use for the image a light detector reads.
                     tracing::debug!("node `{}`: swapped-in kind `{}` takes no input `{port}`; dropped", n.id, n.kind);
                     continue;
                 }
-                let names = in_specs.iter().map(|p| p.name).collect::<Vec<_>>().join(", ");
+                let names = in_specs.iter().map(|p| p.name.as_ref()).collect::<Vec<_>>().join(", ");
                 diags.push(err(
                     pos,
                     format!("node `{}`: kind `{}` has no input `{port}`; its inputs are: {names}", n.id, n.kind),
@@ -213,7 +241,7 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
                 }
             }
         }
-        for spec in in_specs.iter().filter(|s| s.required && !n.inputs.contains_key(s.name)) {
+        for spec in in_specs.iter().filter(|s| s.required && !n.inputs.contains_key(s.name.as_ref())) {
             diags.push(err(
                 doc.pos(n.index, None, None),
                 format!("node `{}` ({}): required input `{}` ({}) is not connected", n.id, n.kind, spec.name, spec.ty),
@@ -226,6 +254,7 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
             params,
             path_params,
             inputs,
+            ports,
         });
     }
 
@@ -233,10 +262,8 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
 
     let mut targets = Vec::new();
     for (i, n) in doc.nodes.iter().enumerate() {
-        if let Some(kind) = &kinds[i] {
-            for p in kind.outputs().iter().filter(|p| p.ty == ValueType::Files) {
-                targets.push((i, p.name.to_string()));
-            }
+        for p in outputs_of[i].iter().flatten().filter(|p| p.ty == ValueType::Files) {
+            targets.push((i, p.name.to_string()));
         }
         let _ = n;
     }

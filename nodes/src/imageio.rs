@@ -422,14 +422,9 @@ pub fn read_single_channel_exr(path: &Path) -> Result<ScalarMap, NodeError> {
 
 /// [`read_single_channel_exr`] of a file within `budget`.
 pub fn read_single_channel_exr_within(path: &Path, budget: Budget) -> Result<ScalarMap, NodeError> {
-    check_regular_file(path)?;
-    exr_channel_names_within(path, budget)?;
-    let img = exr::prelude::read_first_flat_layer_from_file(path)
-        .map_err(|e| NodeError::file(path, format!("not a readable OpenEXR file: {e}")))?;
-    let layer = &img.layer_data;
-    let channels = &layer.channel_data.list;
-    if channels.len() != 1 {
-        let names: Vec<String> = channels.iter().map(|c| c.name.to_string()).collect();
+    let mut exr = read_exr_channels_within(path, budget)?;
+    if exr.channels.len() != 1 {
+        let names: Vec<&str> = exr.channels.keys().map(String::as_str).collect();
         return Err(NodeError::file(
             path,
             format!(
@@ -438,37 +433,95 @@ pub fn read_single_channel_exr_within(path: &Path, budget: Budget) -> Result<Sca
             ),
         ));
     }
+    let (_, data) = exr.channels.pop_first().expect("one channel");
+    check_finite(path, exr.width, data.iter().map(|v| v.is_finite()))?;
+    Ok(Grid::from_vec(exr.width, exr.height, data))
+}
+
+/// The float channels of an OpenEXR file's first layer by name, each `width * height`
+/// values in the display window, and the layer's other header attributes.
+pub struct ExrChannels {
+    pub width: usize,
+    pub height: usize,
+    pub channels: std::collections::BTreeMap<String, Vec<f32>>,
+    pub attributes: std::collections::HashMap<String, exr::meta::attribute::AttributeValue>,
+}
+
+impl ExrChannels {
+    /// A number attribute (written as a float or a double).
+    pub fn number(&self, name: &str) -> Option<f64> {
+        use exr::meta::attribute::AttributeValue as A;
+        match self.attributes.get(name)? {
+            A::F64(v) => Some(*v),
+            A::F32(v) => Some(*v as f64),
+            A::I32(v) => Some(*v as f64),
+            _ => None,
+        }
+    }
+
+    /// A text attribute.
+    pub fn text(&self, name: &str) -> Option<String> {
+        match self.attributes.get(name)? {
+            exr::meta::attribute::AttributeValue::Text(t) => Some(t.to_string()),
+            _ => None,
+        }
+    }
+}
+
+/// Read every channel of an OpenEXR file's first layer with the `exr` crate, since `image`
+/// only reads RGB(A). The data window is placed in the display window, as `image` does for
+/// RGB files, so depth and colour grids of one capture line up; pixels outside the data
+/// window are 0.
+pub fn read_exr_channels_within(path: &Path, budget: Budget) -> Result<ExrChannels, NodeError> {
+    check_regular_file(path)?;
+    exr_channel_names_within(path, budget)?;
+    let img = exr::prelude::read_first_flat_layer_from_file(path)
+        .map_err(|e| NodeError::file(path, format!("not a readable OpenEXR file: {e}")))?;
+    let layer = &img.layer_data;
     let display = img.attributes.display_window;
     let (width, height) = (display.size.width(), display.size.height());
     let offset_x = layer.attributes.layer_position.x() as i64 - display.position.x() as i64;
     let offset_y = layer.attributes.layer_position.y() as i64 - display.position.y() as i64;
     let (lw, lh) = (layer.size.width(), layer.size.height());
-    let samples = &channels[0].sample_data;
-    if samples.len() != lw * lh {
-        return Err(NodeError::file(path, "subsampled OpenEXR channels are not supported; write full resolution"));
-    }
-    let mut data = vec![0.0f32; width * height];
-    for (i, v) in samples.values_as_f32().enumerate() {
-        let (x, y) = ((i % lw) as i64 + offset_x, (i / lw) as i64 + offset_y);
-        if (0..width as i64).contains(&x) && (0..height as i64).contains(&y) {
-            data[y as usize * width + x as usize] = v;
+    let mut channels = std::collections::BTreeMap::new();
+    for channel in &layer.channel_data.list {
+        let samples = &channel.sample_data;
+        if samples.len() != lw * lh {
+            return Err(NodeError::file(path, "subsampled OpenEXR channels are not supported; write full resolution"));
         }
+        let mut data = vec![0.0f32; width * height];
+        for (i, v) in samples.values_as_f32().enumerate() {
+            let (x, y) = ((i % lw) as i64 + offset_x, (i / lw) as i64 + offset_y);
+            if (0..width as i64).contains(&x) && (0..height as i64).contains(&y) {
+                data[y as usize * width + x as usize] = v;
+            }
+        }
+        channels.insert(channel.name.to_string(), data);
     }
-    check_finite(path, width, data.iter().map(|v| v.is_finite()))?;
-    Ok(Grid::from_vec(width, height, data))
+    let attributes = layer.attributes.other.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+    Ok(ExrChannels { width, height, channels, attributes })
 }
 
 /// Encode float channels (each `width * height` values, row-major) as an OpenEXR file.
 fn encode_exr_channels(width: usize, height: usize, channels: Vec<(&str, Vec<f32>)>) -> Result<Vec<u8>, NodeError> {
+    encode_exr_with(width, height, channels, Vec::new())
+}
+
+/// [`encode_exr_channels`] with header attributes beside the channels.
+pub fn encode_exr_with(
+    width: usize,
+    height: usize,
+    channels: Vec<(&str, Vec<f32>)>,
+    attributes: Vec<(&str, exr::meta::attribute::AttributeValue)>,
+) -> Result<Vec<u8>, NodeError> {
     use exr::prelude::*;
     let list: Vec<AnyChannel<FlatSamples>> =
         channels.into_iter().map(|(name, values)| AnyChannel::new(name, FlatSamples::F32(values))).collect();
-    let layer = Layer::new(
-        (width, height),
-        LayerAttributes::default(),
-        Encoding::SMALL_LOSSLESS,
-        AnyChannels::sort(list.into()),
-    );
+    let mut layer_attributes = LayerAttributes::default();
+    for (name, value) in attributes {
+        layer_attributes.other.insert(Text::from(name), value);
+    }
+    let layer = Layer::new((width, height), layer_attributes, Encoding::SMALL_LOSSLESS, AnyChannels::sort(list.into()));
     let mut bytes = Vec::new();
     Image::from_layer(layer)
         .write()

@@ -13,6 +13,7 @@
 //!   layers, a silhouette dome, known depth.
 //! - [`light`]: downscaling and light detection from a single image (\[LMHRG10\]).
 //! - [`export`]: a fitted material for other renderers (pbrt-v4, Mitsuba 3, Blender, CSV).
+//! - [`external`]: an external program as a node (`command`), over files in standard formats.
 //!
 //! Shared code: [`optics`] (Fresnel, measured materials), [`pairs`] (the pair kernel over all
 //! object pixels that assembly and rendering share), [`imageio`] (image files), [`plot`],
@@ -27,6 +28,7 @@ use bssrdf_api::Registry;
 
 pub mod assemble;
 pub mod export;
+pub mod external;
 pub mod fit;
 pub mod imageio;
 pub mod io;
@@ -54,4 +56,5 @@ pub fn register_all(registry: &mut Registry) {
     shape::register(registry);
     light::register(registry);
     export::register(registry);
+    external::register(registry);
 }

@@ -1,7 +1,7 @@
 //! The one harness of the node tests: a node is run as the engine runs it. Parameters are
 //! merged and checked as validation merges them (the declared defaults, each override
 //! through its `ParamType::check`, an unknown name refused), then `check_params`, then
-//! `run`; every declared output must be produced, with its declared type. The stage
+//! `run`; every output its ports declare must be produced, with its declared type. The stage
 //! modules' `testing` helpers re-export these and add their own fixtures.
 
 use std::collections::BTreeMap;
@@ -48,9 +48,10 @@ pub fn run_warned(
     let inputs: BTreeMap<String, Arc<Value>> = inputs.into_iter().map(|(k, v)| (k.to_string(), Arc::new(v))).collect();
     let ctx = RunContext::new("test", &params, &inputs);
     let out = node.run(&ctx)?;
-    for port in node.outputs() {
-        let value =
-            out.get(port.name).unwrap_or_else(|| panic!("{} did not produce output `{}`", node.kind(), port.name));
+    for port in node.ports(&params)?.outputs {
+        let value = out
+            .get(port.name.as_ref())
+            .unwrap_or_else(|| panic!("{} did not produce output `{}`", node.kind(), port.name));
         assert_eq!(value.value_type(), port.ty, "{}: output `{}` has the wrong type", node.kind(), port.name);
     }
     Ok((out, ctx.into_warnings()))

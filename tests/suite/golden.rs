@@ -30,7 +30,7 @@ fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// Loaders and merges the bundled graphs do not use, on the bundled example's files.
+/// Loaders, merges and a command that the bundled graphs do not use, on the bundled example's files.
 const EXTRA: &str = r#"(
     nodes: [
         (id: "depth", kind: "load_depth", params: (path: "EXAMPLE/depth.exr")),
@@ -41,8 +41,10 @@ const EXTRA: &str = r#"(
         (id: "estimate", kind: "load_profile", params: (path: "EXAMPLE-profile.json")),
         (id: "truth", kind: "dipole_profile", params: (material: "marble")),
         (id: "error", kind: "profile_error", inputs: (profile: "estimate.profile", reference: "truth.profile")),
+        (id: "copied", kind: "command", inputs: (lights: "both.lights"),
+         params: (inputs: ["lights: light_set"], outputs: ["lights: light_set"], argv: ["cp", "{input.lights}", "{output.lights}"])),
     ],
-    outputs: ["depth.depth", "normals.normals", "both.lights", "error.error"],
+    outputs: ["depth.depth", "normals.normals", "both.lights", "error.error", "copied.lights"],
 )"#;
 
 /// The runs: (label, graph, --set, --swap). `small` is a capture of 64 x 52 pixels that the
@@ -334,7 +336,7 @@ fn measure() -> Table {
             .nodes
             .iter()
             .enumerate()
-            .flat_map(|(i, n)| n.kind.outputs().into_iter().map(move |p| (i, p.name.to_string())))
+            .flat_map(|(i, n)| n.ports.outputs.iter().map(move |p| (i, p.name.to_string())))
             .collect();
         let out =
             run(&plan, &RunOptions { store: Some(&store), progress: false }).unwrap_or_else(|e| panic!("{label}: {e}"));

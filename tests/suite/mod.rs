@@ -1,6 +1,7 @@
 mod appearance;
 mod cache;
 mod cli;
+mod command;
 mod controlled;
 mod failures;
 mod fuzz;

@@ -18,7 +18,7 @@ pub mod profile;
 pub mod value;
 
 pub use node::{
-    compose_version, Node, NodeError, Outputs, PortSpec, Progress, ProgressSink, Registry, RunContext, Warning,
+    compose_version, Node, NodeError, Outputs, PortSpec, Ports, Progress, ProgressSink, Registry, RunContext, Warning,
 };
 pub use param::{ParamSpec, ParamType, Params};
 pub use profile::{Basis, BasisKind, ChannelProfile, DipoleParams, HermiteCurve, Profile};

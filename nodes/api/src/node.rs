@@ -1,5 +1,6 @@
 //! The [`Node`] trait, port declarations, the run context and the kind registry.
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::fmt;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -11,7 +12,8 @@ use crate::value::{FromValue, Value, ValueType};
 /// A typed input or output port.
 #[derive(Clone, Debug)]
 pub struct PortSpec {
-    pub name: &'static str,
+    /// Fixed for most kinds; a kind whose parameters declare its ports names them at run time.
+    pub name: Cow<'static, str>,
     pub ty: ValueType,
     /// Inputs only: a required input must be connected.
     pub required: bool,
@@ -20,13 +22,17 @@ pub struct PortSpec {
 
 impl PortSpec {
     pub fn input(name: &'static str, ty: ValueType, doc: &'static str) -> Self {
-        PortSpec { name, ty, required: true, doc }
+        PortSpec { name: Cow::Borrowed(name), ty, required: true, doc }
     }
     pub fn optional(name: &'static str, ty: ValueType, doc: &'static str) -> Self {
-        PortSpec { name, ty, required: false, doc }
+        PortSpec { name: Cow::Borrowed(name), ty, required: false, doc }
     }
     pub fn output(name: &'static str, ty: ValueType, doc: &'static str) -> Self {
-        PortSpec { name, ty, required: true, doc }
+        PortSpec { name: Cow::Borrowed(name), ty, required: true, doc }
+    }
+    /// A port whose name is only known at run time (declared by a parameter).
+    pub fn named(name: String, ty: ValueType, required: bool, doc: &'static str) -> Self {
+        PortSpec { name: Cow::Owned(name), ty, required, doc }
     }
 }
 
@@ -225,6 +231,13 @@ pub const fn compose_version(own: u32, shared: &[u32]) -> u32 {
     h
 }
 
+/// The input and output ports of one node.
+#[derive(Clone, Debug)]
+pub struct Ports {
+    pub inputs: Vec<PortSpec>,
+    pub outputs: Vec<PortSpec>,
+}
+
 /// A node kind. Implementations are stateless: everything a run depends on comes in
 /// through parameters and inputs, which is what makes the cache key sound.
 pub trait Node: Send + Sync + 'static {
@@ -238,6 +251,12 @@ pub trait Node: Send + Sync + 'static {
     fn version(&self) -> u32;
     fn inputs(&self) -> Vec<PortSpec>;
     fn outputs(&self) -> Vec<PortSpec>;
+    /// The ports of a node with these (checked) parameters: `inputs()` and `outputs()` for
+    /// every kind whose ports are fixed. A kind whose parameters declare its ports (`command`)
+    /// overrides it; its `inputs()` and `outputs()` then list what the catalogue shows.
+    fn ports(&self, _params: &Params) -> Result<Ports, NodeError> {
+        Ok(Ports { inputs: self.inputs(), outputs: self.outputs() })
+    }
     fn params(&self) -> Vec<ParamSpec>;
     /// Check parameter values beyond their types (ranges, consistency), for `bssrdf check`.
     /// The default decodes nothing and accepts everything.

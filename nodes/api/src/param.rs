@@ -32,6 +32,11 @@ pub enum ParamType {
     Vec3,
     /// A list of numbers, written `[a, b, ...]`.
     FloatList,
+    /// A list of strings, written `["a", "b", ...]`.
+    StringList,
+    /// A list of files, written `["a", "b", ...]`: each resolved and hashed by contents as a
+    /// [`ParamType::Path`] is.
+    PathList,
 }
 
 impl ParamType {
@@ -48,6 +53,8 @@ impl ParamType {
             }
             ParamType::Vec3 => "(x, y, z)".into(),
             ParamType::FloatList => "[float, ...]".into(),
+            ParamType::StringList => "[string, ...]".into(),
+            ParamType::PathList => "[path, ...]".into(),
         }
     }
 
@@ -64,6 +71,8 @@ impl ParamType {
             ParamType::Choice(_) => self.describe(),
             ParamType::Vec3 => "three numbers (x, y, z)".into(),
             ParamType::FloatList => "a list of numbers [a, b, ...]".into(),
+            ParamType::StringList => "a list of strings [\"a\", \"b\", ...]".into(),
+            ParamType::PathList => "a list of paths [\"a\", \"b\", ...]".into(),
         }
     }
 
@@ -112,6 +121,10 @@ impl ParamType {
                 V::Seq(items) if items.iter().all(|v| number(v).is_some()) => {
                     Ok(V::Seq(items.iter().map(|v| V::Number(number(v).unwrap().into())).collect()))
                 }
+                _ => Err(wrong()),
+            },
+            ParamType::StringList | ParamType::PathList => match value {
+                V::Seq(items) if items.iter().all(|v| matches!(v, V::String(_))) => Ok(value.clone()),
                 _ => Err(wrong()),
             },
         }
@@ -174,6 +187,13 @@ impl ParamSpec {
     pub fn vec3(name: &'static str, default: [f64; 3], doc: &'static str) -> Self {
         let v = default.iter().map(|x| ron::Value::Number((*x).into())).collect();
         ParamSpec { name, ty: ParamType::Vec3, default: ron::Value::Seq(v), doc }
+    }
+    pub fn string_list(name: &'static str, default: &[&str], doc: &'static str) -> Self {
+        let v = default.iter().map(|x| ron::Value::String(x.to_string())).collect();
+        ParamSpec { name, ty: ParamType::StringList, default: ron::Value::Seq(v), doc }
+    }
+    pub fn path_list(name: &'static str, doc: &'static str) -> Self {
+        ParamSpec { name, ty: ParamType::PathList, default: ron::Value::Seq(Vec::new()), doc }
     }
     pub fn float_list(name: &'static str, default: &[f64], doc: &'static str) -> Self {
         let v = default.iter().map(|x| ron::Value::Number((*x).into())).collect();

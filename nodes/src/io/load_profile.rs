@@ -37,6 +37,10 @@ struct JsonChannel {
     basis: Option<Basis>,
     #[serde(default)]
     dipole: Option<DipoleParams>,
+    /// The curve's own slopes at `r` (the `command` kind's files): the curve is then restored
+    /// exactly instead of given monotone slopes.
+    #[serde(default)]
+    slopes: Option<Vec<f64>>,
 }
 
 #[derive(Deserialize)]
@@ -133,7 +137,17 @@ fn channel_from_json(path: &Path, c: usize, ch: JsonChannel) -> Result<ChannelPr
             if let Some(k) = ch.r.iter().chain(&ch.rd).position(|v| !v.is_finite()) {
                 return Err(bad(format!("sample {k} of `r`/`rd` is not a finite number")));
             }
-            let slopes = monotone_slopes(&ch.r, &ch.rd);
+            let slopes = match ch.slopes {
+                None => monotone_slopes(&ch.r, &ch.rd),
+                Some(slopes) if slopes.len() == ch.r.len() && slopes.iter().all(|v| v.is_finite()) => slopes,
+                Some(slopes) => {
+                    return Err(bad(format!(
+                        "`slopes` must be {} finite numbers, one per sample of `r`, found {}",
+                        ch.r.len(),
+                        slopes.len()
+                    )))
+                }
+            };
             Some(HermiteCurve { knots: ch.r, values: ch.rd, slopes })
         }
         // The samples were computed from a representation restored exactly here.

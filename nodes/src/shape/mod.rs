@@ -433,7 +433,8 @@ mod tests {
         assert_eq!(names, ["depth_from_file", "depth_layers", "silhouette_depth"]);
         for node in r.kinds() {
             assert!(!node.doc().is_empty() && node.version() >= 1, "{}", node.kind());
-            let inputs: Vec<_> = node.inputs().iter().map(|p| (p.name, p.required)).collect();
+            let specs = node.inputs();
+            let inputs: Vec<_> = specs.iter().map(|p| (p.name.as_ref(), p.required)).collect();
             assert_eq!(inputs, [("image", false), ("matte", true)], "{}", node.kind());
             let params = testing::params(node.as_ref(), &[]);
             if let Err(e) = node.check_params(&params) {

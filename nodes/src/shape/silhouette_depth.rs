@@ -158,8 +158,8 @@ mod tests {
         );
         assert_eq!(plain, with);
         let ports = |node: &dyn Node| {
-            let i: Vec<_> = node.inputs().iter().map(|p| (p.name, p.ty, p.required)).collect();
-            let o: Vec<_> = node.outputs().iter().map(|p| (p.name, p.ty)).collect();
+            let i: Vec<_> = node.inputs().iter().map(|p| (p.name.to_string(), p.ty, p.required)).collect();
+            let o: Vec<_> = node.outputs().iter().map(|p| (p.name.to_string(), p.ty)).collect();
             (i, o)
         };
         assert_eq!(ports(&SilhouetteDepth), ports(&super::super::depth_layers::DepthLayers));
