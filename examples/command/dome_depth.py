@@ -11,8 +11,6 @@ import sys
 
 import numpy as np
 
-from bssrdf_files import read_mask, write_surface
-
 
 def distance_to_background(mask):
     """Euclidean distance (pixels) from each object pixel's centre to the nearest background
@@ -41,6 +39,9 @@ def main():
     parser.add_argument("surface")
     parser.add_argument("--dome", type=float, default=1.0)
     args = parser.parse_args()
+    # Here, not at the top: the in-process example imports this file's distance transform only.
+    from bssrdf_files import read_mask, write_surface
+
     mask = read_mask(args.matte)
     if not mask.any():
         sys.exit(f"{args.matte}: the matte is empty")

@@ -130,7 +130,7 @@ pub fn write_value(value: &Value, path: &Path) -> Result<(), NodeError> {
 
 /// The profile.json document, with each smooth curve written through its own knots and
 /// slopes, so that reading it back restores the same curve.
-fn profile_document(profile: &Profile) -> serde_json::Value {
+pub fn profile_document(profile: &Profile) -> serde_json::Value {
     let samples: Vec<(Vec<f64>, Vec<f64>)> = (0..profile.channels.len())
         .map(|c| match &profile.channels[c].smooth {
             Some(curve) => (curve.knots.clone(), curve.values.clone()),
@@ -144,6 +144,12 @@ fn profile_document(profile: &Profile) -> serde_json::Value {
         }
     }
     doc
+}
+
+/// A profile from the document [`profile_document`] writes (or `save_profile`'s); `source`
+/// names where it came from in errors.
+pub fn profile_from_json(source: &Path, text: &str) -> Result<Profile, NodeError> {
+    crate::io::load_profile::parse_profile(source, text)
 }
 
 fn read_text(path: &Path) -> Result<String, NodeError> {
@@ -247,7 +253,7 @@ pub fn read_value(ty: ValueType, path: &Path) -> Result<Value, NodeError> {
             }
             Value::System(system)
         }
-        ValueType::Profile => Value::Profile(crate::io::load_profile::parse_profile(path, &read_text(path)?)?),
+        ValueType::Profile => Value::Profile(profile_from_json(path, &read_text(path)?)?),
         ValueType::Scalar => {
             let x: f64 = read_json(path, "a number")?;
             Value::Scalar(Scalar(x))
@@ -272,36 +278,90 @@ fn read_surface(path: &Path, mut e: ExrChannels) -> Result<Surface, NodeError> {
             ))
         }
     };
-    let [mask] = <[Vec<f32>; 1]>::try_from(take(&mut e, path, &["mask"])?).expect("one channel");
-    let mask = Grid::from_vec(w, h, mask.iter().map(|&m| m > 0.5).collect::<Vec<bool>>());
-    if !mask.data.iter().any(|&m| m) {
-        return Err(NodeError::file(path, "channel `mask` is empty: no pixel is above 0.5"));
-    }
+    let mask = take(&mut e, path, &["mask"])?.remove(0);
     let front = take(&mut e, path, &["front.Z"])?.remove(0);
-    check_finite(path, w, "front.Z", &front, Some(&mask.data))?;
-    let front_depth = Grid::from_vec(w, h, front);
-    let normals_or_derived = |e: &mut ExrChannels, prefix: &str, depth: &Grid<f32>, sign: f32| {
+    let normals = |e: &mut ExrChannels, prefix: &str| -> Result<Option<Vec<[f32; 3]>>, NodeError> {
         let names: Vec<String> = ["X", "Y", "Z"].iter().map(|c| format!("{prefix}.N.{c}")).collect();
-        if names.iter().all(|n| e.channels.contains_key(n)) {
-            let names: Vec<&str> = names.iter().map(String::as_str).collect();
-            let data = zip3(take(e, path, &names)?);
-            let sum: Vec<f32> = data.iter().map(|n| n[0] + n[1] + n[2]).collect();
-            check_finite(path, w, &format!("{prefix}.N"), &sum, Some(&mask.data))?;
-            Ok::<_, NodeError>(NormalMap(Grid::from_vec(w, h, data)))
-        } else {
-            let n = crate::shape::normals_from_depth(depth, &mask, pixel_size);
-            Ok(NormalMap(Grid::from_vec(w, h, n.0.data.iter().map(|v| v.map(|c| sign * c)).collect())))
+        if !names.iter().all(|n| e.channels.contains_key(n)) {
+            return Ok(None);
+        }
+        let names: Vec<&str> = names.iter().map(String::as_str).collect();
+        Ok(Some(zip3(take(e, path, &names)?)))
+    };
+    let front_normals = normals(&mut e, "front")?;
+    let back = match e.channels.contains_key("back.Z") {
+        true => Some(take(&mut e, path, &["back.Z"])?.remove(0)),
+        false => None,
+    };
+    let back_normals = normals(&mut e, "back")?;
+    let parts = SurfaceParts { width: w, height: h, mask, front, front_normals, back, back_normals, pixel_size, unit };
+    surface_from_parts(parts).map_err(|e| NodeError::file(path, e))
+}
+
+/// A surface's grids as a program gives them: the mask as coverage (on above 0.5), the
+/// normals and the back optional.
+pub struct SurfaceParts {
+    pub width: usize,
+    pub height: usize,
+    pub mask: Vec<f32>,
+    pub front: Vec<f32>,
+    pub front_normals: Option<Vec<[f32; 3]>>,
+    pub back: Option<Vec<f32>>,
+    pub back_normals: Option<Vec<[f32; 3]>>,
+    pub pixel_size: f64,
+    pub unit: DistanceUnit,
+}
+
+/// The surface of `parts`, with normals from the depth where they are missing (by central
+/// differences, as `shape/` makes them) and the front mirrored where the back is. The error
+/// says which grid is wrong.
+pub fn surface_from_parts(parts: SurfaceParts) -> Result<Surface, String> {
+    let SurfaceParts { width: w, height: h, pixel_size, unit, .. } = parts;
+    let n = w * h;
+    let sizes = [("mask", parts.mask.len()), ("front depth", parts.front.len())]
+        .into_iter()
+        .chain(parts.back.as_ref().map(|b| ("back depth", b.len())))
+        .chain(parts.front_normals.as_ref().map(|b| ("front normals", b.len())))
+        .chain(parts.back_normals.as_ref().map(|b| ("back normals", b.len())));
+    for (what, len) in sizes {
+        if len != n {
+            return Err(format!("the {what} has {len} pixels, not {w} x {h}"));
+        }
+    }
+    if !(pixel_size.is_finite() && pixel_size > 0.0) {
+        return Err(format!("the pixel size must be a positive number, got {pixel_size}"));
+    }
+    let mask = Grid::from_vec(w, h, parts.mask.iter().map(|&m| m > 0.5).collect::<Vec<bool>>());
+    if !mask.data.iter().any(|&m| m) {
+        return Err("the mask is empty: no pixel is above 0.5".into());
+    }
+    let finite = |what: &str, values: &mut dyn Iterator<Item = bool>| match values
+        .zip(&mask.data)
+        .position(|(ok, &on)| on && !ok)
+    {
+        None => Ok(()),
+        Some(i) => Err(format!("the {what} at pixel (row {}, col {}) is not a finite number", i / w, i % w)),
+    };
+    let normals_or_derived = |given: Option<Vec<[f32; 3]>>, depth: &Grid<f32>, sign: f32, what: &str| match given {
+        Some(data) => {
+            finite(what, &mut data.iter().map(|v| v.iter().all(|c| c.is_finite())))?;
+            Ok::<_, String>(NormalMap(Grid::from_vec(w, h, data)))
+        }
+        None => {
+            let derived = crate::shape::normals_from_depth(depth, &mask, pixel_size);
+            Ok(NormalMap(Grid::from_vec(w, h, derived.0.data.iter().map(|v| v.map(|c| sign * c)).collect())))
         }
     };
-    let front_normals = normals_or_derived(&mut e, "front", &front_depth, 1.0)?;
-    if !e.channels.contains_key("back.Z") {
+    finite("front depth", &mut parts.front.iter().map(|v| v.is_finite()))?;
+    let front_depth = Grid::from_vec(w, h, parts.front);
+    let front_normals = normals_or_derived(parts.front_normals, &front_depth, 1.0, "front normal")?;
+    let Some(back) = parts.back else {
         return Ok(Surface::mirrored(unit, pixel_size, mask, front_depth, front_normals));
-    }
-    let back = take(&mut e, path, &["back.Z"])?.remove(0);
-    check_finite(path, w, "back.Z", &back, Some(&mask.data))?;
+    };
+    finite("back depth", &mut back.iter().map(|v| v.is_finite()))?;
     let back_depth = Grid::from_vec(w, h, back);
     // The back faces away from the camera: the depth's normals turned round.
-    let back_normals = normals_or_derived(&mut e, "back", &back_depth, -1.0)?;
+    let back_normals = normals_or_derived(parts.back_normals, &back_depth, -1.0, "back normal")?;
     Ok(Surface { unit, pixel_size, mask, front_depth, front_normals, back_depth, back_normals })
 }
 
