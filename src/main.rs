@@ -8,7 +8,7 @@ use anyhow::{anyhow, Context, Result};
 use bssrdf::execute::Status;
 use bssrdf::session::{RunConfig, Session, SessionError};
 use bssrdf::store::{parse_size, Store};
-use bssrdf::sweep::Axis;
+use bssrdf::sweep::{Axis, Shard};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
@@ -84,7 +84,16 @@ enum Command {
     },
     /// Run the cartesian product of parameter values and node kinds; write sweep.csv.
     Sweep {
-        graph: PathBuf,
+        /// The graph (not with --merge).
+        #[arg(required_unless_present = "merge")]
+        graph: Option<PathBuf>,
+        /// Run only the I-th (from 1) of N disjoint slices of the variants; the last shard to
+        /// finish in a shared --out writes the tables.
+        #[arg(long, value_name = "I/N", conflicts_with = "merge")]
+        shard: Option<String>,
+        /// Write the tables of the shards in these output folders (into the first), instead of running.
+        #[arg(long, value_name = "DIR", num_args = 1.., conflicts_with_all = ["graph", "out"])]
+        merge: Vec<PathBuf>,
         /// NODE.PARAM=V1,V2,...
         #[arg(long = "vary", value_name = "NODE.PARAM=V1,V2,...")]
         vary: Vec<String>,
@@ -96,8 +105,8 @@ enum Command {
         /// Only these columns, in this order, in sweep.csv and sweep.md (default: every field in the CSV; status, time, cached nodes and the results that differ in the Markdown)
         #[arg(long, value_delimiter = ',', value_name = "COLUMN,...")]
         columns: Option<Vec<String>>,
-        #[arg(long, value_name = "DIR")]
-        out: PathBuf,
+        #[arg(long, value_name = "DIR", required_unless_present = "merge")]
+        out: Option<PathBuf>,
         #[command(flatten)]
         cache: CacheArgs,
     },
@@ -226,7 +235,19 @@ fn run(command: Command) -> Result<ExitCode> {
             say(format_args!("{}", bssrdf::dot::to_dot(&plan)))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Sweep { graph, vary, swap_each, overrides, columns, out, cache } => {
+        Command::Sweep { graph, shard, merge, vary, swap_each, overrides, columns, out, cache } => {
+            if !merge.is_empty() {
+                let merged = bssrdf::sweep::merge(&merge).map_err(report)?;
+                let out = &merge[0];
+                let plotted = write_sweep_plots(out, &merged.rows)?;
+                let figures: &[&str] = if plotted { &["sweep.png", "sweep-log.png"] } else { &[] };
+                bssrdf::sweep::write_html(out, &merged.axes, &merged.rows, merged.columns.as_deref(), figures)
+                    .map_err(report)?;
+                eprintln!("{} variants merged; tables in {}", merged.rows.len(), out.join("sweep.csv").display());
+                return Ok(ExitCode::SUCCESS);
+            }
+            let (graph, out) = (graph.expect("clap requires it"), out.expect("clap requires it"));
+            let shard = shard.map(|s| Shard::parse(&s)).transpose().map_err(|e| anyhow!("--shard {e}"))?;
             let mut axes = Vec::new();
             for v in &vary {
                 axes.push(Axis::vary(v).map_err(|e| anyhow!("--vary {e}"))?);
@@ -235,8 +256,23 @@ fn run(command: Command) -> Result<ExitCode> {
                 axes.push(Axis::swap_each(s).map_err(|e| anyhow!("--swap-each {e}"))?);
             }
             let request = session.request(&graph, &overrides.sets, &overrides.swaps);
-            let rows = bssrdf::sweep::sweep(&session, &request, &axes, &config(&cache, None), &out, columns.as_deref())
-                .map_err(report)?;
+            let swept =
+                bssrdf::sweep::sweep(&session, &request, &axes, &config(&cache, None), &out, columns.as_deref(), shard)
+                    .map_err(report)?;
+            let rows = swept.rows;
+            if !swept.merged {
+                let shard = shard.expect("only a shard leaves the tables to others");
+                eprintln!(
+                    "shard {}/{}: {} variants in {}; the last shard to finish writes the tables (or: bssrdf sweep \
+                     --merge {})",
+                    shard.index,
+                    shard.count,
+                    rows.len(),
+                    out.display(),
+                    out.display()
+                );
+                return Ok(ExitCode::SUCCESS);
+            }
             let plotted = write_sweep_plots(&out, &rows)?;
             let figures: &[&str] = if plotted { &["sweep.png", "sweep-log.png"] } else { &[] };
             bssrdf::sweep::write_html(&out, &axes, &rows, columns.as_deref(), figures).map_err(report)?;

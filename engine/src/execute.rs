@@ -156,6 +156,9 @@ impl RunOutput {
     }
 }
 
+/// How often a run waiting for another run's entry looks for it.
+const LEASE_POLL: std::time::Duration = std::time::Duration::from_millis(50);
+
 /// Where a needed node is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum State {
@@ -167,6 +170,8 @@ enum State {
     Loading,
     /// It must run, and waits for the values it reads.
     Queued,
+    /// Another run sharing the cache holds its lease: waiting for that run's entry.
+    Awaiting,
     Running,
     /// Its values are here: it ran, or its entry was read.
     Done,
@@ -186,6 +191,17 @@ enum Message {
         outcome: Result<(Shelf, Meta), String>,
         own: Vec<String>,
         cache_warning: Option<String>,
+    },
+    /// The entry another run computed under the node's lease.
+    Shared {
+        i: usize,
+        seconds: f64,
+        meta: Meta,
+        entry: Entry,
+    },
+    /// The other run's lease ended without an entry (it failed or died).
+    LeaseFree {
+        i: usize,
     },
 }
 
@@ -216,6 +232,8 @@ struct Coordinator<'a> {
     failed: BTreeMap<usize, String>,
     cache_warnings: Vec<String>,
     in_flight: usize,
+    /// The leases this run holds, released once the node's entry is written.
+    leases: Vec<Option<crate::lease::Lease>>,
     overall: Option<ProgressBar>,
     multi: Option<MultiProgress>,
 }
@@ -253,6 +271,7 @@ pub fn run(plan: &Plan, options: &RunOptions) -> Result<RunOutput, RunError> {
         failed: BTreeMap::new(),
         cache_warnings: Vec::new(),
         in_flight: 0,
+        leases: (0..n).map(|_| None).collect(),
         overall,
         multi,
     };
@@ -368,12 +387,45 @@ impl<'a> Coordinator<'a> {
     where
         'a: 's,
     {
+        if let (Some(store), Some(key)) = (self.store, self.keys[i]) {
+            match store.claim(&key) {
+                crate::lease::Claim::Mine(lease) => self.leases[i] = Some(lease),
+                crate::lease::Claim::Theirs => return self.await_entry(i, store, key, tx),
+            }
+        }
         self.state[i] = State::Queued;
         let ups: Vec<usize> = self.plan.nodes[i].inputs.values().map(|(up, _)| *up).collect();
         for up in ups {
             self.want(up, scope, tx);
         }
         self.start_if_ready(i, scope, tx);
+    }
+
+    /// Another run computes node `i`: wait, on a thread of its own (not a rayon worker, which
+    /// this run's nodes need), for its entry, or for its lease to end without one.
+    fn await_entry(&mut self, i: usize, store: &Store, key: Key, tx: &Sender<Message>) {
+        tracing::debug!("node `{}`: another run holds its lease; waiting for its entry", self.plan.nodes[i].id);
+        self.state[i] = State::Awaiting;
+        self.in_flight += 1;
+        let (root, tx) = (store.root().to_path_buf(), tx.clone());
+        std::thread::spawn(move || {
+            let t = Instant::now();
+            let Ok(store) = Store::open(&root) else {
+                let _ = tx.send(Message::LeaseFree { i });
+                return;
+            };
+            loop {
+                std::thread::sleep(LEASE_POLL);
+                if let (Ok(meta), Ok(entry)) = (store.meta(&key), store.get(&key)) {
+                    let _ = tx.send(Message::Shared { i, seconds: t.elapsed().as_secs_f64(), meta, entry });
+                    return;
+                }
+                if !store.leased(&key) {
+                    let _ = tx.send(Message::LeaseFree { i });
+                    return;
+                }
+            }
+        });
     }
 
     /// Some node reads `i`'s values: load them if they are only in the cache.
@@ -523,7 +575,19 @@ impl<'a> Coordinator<'a> {
                 self.note_miss(i, &miss);
                 self.must_run(i, scope, tx);
             }
+            Message::Shared { i, seconds, meta, entry } => {
+                self.seconds[i] = seconds;
+                self.events.push(Event::Loaded(self.plan.nodes[i].id.clone()));
+                self.learn(i, meta, scope, tx);
+                self.values[i] = Some(Arc::new(shelve(entry.outputs)));
+                self.state[i] = State::Done;
+                self.wake_readers(i, scope, tx);
+            }
+            // Look it up again: the entry may have come after all; if not, claim it.
+            Message::LeaseFree { i } => self.key(i, scope, tx),
             Message::Ran { i, seconds, outcome, own, cache_warning } => {
+                // The entry is written (or could not be): the key is free for other runs.
+                self.leases[i] = None;
                 self.seconds[i] = seconds;
                 self.cache_warnings.extend(cache_warning);
                 let id = self.plan.nodes[i].id.clone();
@@ -569,7 +633,7 @@ impl<'a> Coordinator<'a> {
             State::Done if self.ran[i] => Status::Ran,
             State::Done | State::Cached => Status::Cached,
             // Never keyed, or never given its inputs: something upstream failed.
-            State::Waiting | State::Queued | State::Loading | State::Running => Status::Skipped,
+            State::Waiting | State::Queued | State::Awaiting | State::Loading | State::Running => Status::Skipped,
         };
         let warnings = needed
             .iter()

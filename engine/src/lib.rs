@@ -31,6 +31,7 @@ pub mod execute;
 pub mod explain;
 pub mod graph;
 pub mod key;
+pub mod lease;
 pub mod outdir;
 pub mod session;
 pub mod spans;

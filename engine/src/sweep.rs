@@ -9,9 +9,17 @@
 //! nodes) runs once: the first variant computes it, the others find it in the cache. Its
 //! warnings come with it, so each variant lists the warnings of all its nodes (in its
 //! `run.json` and in [`SweepRow::warnings`]).
+//!
+//! Shards (`--shard I/N`): shard I runs the variants whose index in the fixed order of the
+//! product is I - 1 modulo N, the same slices on any machine, and writes its rows to
+//! `shards/I-of-N.json` in the output folder. Whichever shard finds all N files there when it
+//! ends writes the tables an unsharded run would have written ([`merge`] does the same for
+//! shards written to other folders). Shards started at the same moment on one cache compute
+//! each shared node once: the first to claim its key holds a lease on it, the others wait
+//! for its entry ([`crate::lease`]).
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use bssrdf_api::{Value, Warning};
 
@@ -19,7 +27,7 @@ use crate::session::{Request, RunConfig, Session, SessionError};
 use crate::store::write_atomic;
 
 /// One axis of the sweep: `--vary NODE.PARAM=V1,V2` or `--swap-each NODE=K1,K2`.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Axis {
     /// `basis.count` or `solve` (for a swap).
     pub name: String,
@@ -44,6 +52,41 @@ impl Axis {
     }
 }
 
+/// `--shard I/N`: the I-th (from 1) of N disjoint slices of the variants.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Shard {
+    pub fn parse(text: &str) -> Result<Shard, String> {
+        let parsed = text.split_once('/').and_then(|(i, n)| Some((i.trim().parse().ok()?, n.trim().parse().ok()?)));
+        match parsed {
+            Some((index, count)) if count >= 1 && (1..=count).contains(&index) => Ok(Shard { index, count }),
+            _ => Err(format!("`{text}`: expected I/N with 1 <= I <= N, for example --shard 1/4")),
+        }
+    }
+
+    /// Whether variant `v` (from 0, in the product's order) is this shard's.
+    pub fn owns(&self, v: usize) -> bool {
+        v % self.count == self.index - 1
+    }
+}
+
+/// What a shard writes to `shards/I-of-N.json`: enough to merge without the graph.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct ShardFile {
+    /// The sweep's identity: its axes and variants (shards of another sweep do not merge).
+    sweep: String,
+    shard: usize,
+    shards: usize,
+    variants: usize,
+    axes: Vec<Axis>,
+    columns: Option<Vec<String>>,
+    rows: Vec<SweepRow>,
+}
+
 /// Split on commas that are not inside brackets, parentheses or quotes, so RON values such
 /// as `(0, 0, 1)` stay whole.
 fn split_top_level(text: &str) -> Vec<String> {
@@ -65,7 +108,10 @@ fn split_top_level(text: &str) -> Vec<String> {
     out
 }
 
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct SweepRow {
+    /// The variant's place in the product's order.
+    pub index: usize,
     pub variant: String,
     pub values: Vec<String>,
     pub fields: BTreeMap<String, String>,
@@ -137,16 +183,25 @@ pub fn sweep(
     config: &RunConfig,
     out_dir: &Path,
     columns: Option<&[String]>,
-) -> Result<Vec<SweepRow>, SessionError> {
+    shard: Option<Shard>,
+) -> Result<Swept, SessionError> {
     if axes.is_empty() {
         return Err(SessionError::Usage("sweep needs at least one --vary or --swap-each".into()));
     }
     let store = session.open_store(base, config)?;
     let mut rows = Vec::new();
     let variants = variants(base, axes)?;
-    let total = variants.len();
+    let identity = {
+        let names: Vec<&str> = variants.iter().map(|v| v.name.as_str()).collect();
+        let text = serde_json::to_string(&(axes, &names)).unwrap_or_default();
+        blake3::hash(text.as_bytes()).to_hex()[..16].to_string()
+    };
+    let count = variants.len();
+    let mine: Vec<(usize, Variant)> =
+        variants.into_iter().enumerate().filter(|(v, _)| shard.is_none_or(|s| s.owns(*v))).collect();
+    let total = mine.len();
     let started = std::time::Instant::now();
-    for (done, Variant { name: variant, request, values }) in variants.into_iter().enumerate() {
+    for (done, (index, Variant { name: variant, request, values })) in mine.into_iter().enumerate() {
         let variant_started = std::time::Instant::now();
         let dir = out_dir.join(&variant);
         let mut fields = BTreeMap::new();
@@ -201,8 +256,116 @@ pub fn sweep(
         let mut seen = BTreeSet::new();
         warnings.retain(|w: &Warning| seen.insert((w.node.clone(), w.message.clone())));
         progress_line(done + 1, total, &variant, &fields, variant_started.elapsed().as_secs_f64(), started);
-        rows.push(SweepRow { variant, values, fields, ran, warnings });
+        rows.push(SweepRow { index, variant, values, fields, ran, warnings });
     }
+    let Some(shard) = shard else {
+        write_tables(axes, &rows, out_dir, columns)?;
+        return Ok(Swept { rows, merged: true });
+    };
+    let file = ShardFile {
+        sweep: identity.clone(),
+        shard: shard.index,
+        shards: shard.count,
+        variants: count,
+        axes: axes.to_vec(),
+        columns: columns.map(<[String]>::to_vec),
+        rows,
+    };
+    let dir = out_dir.join("shards");
+    std::fs::create_dir_all(&dir).map_err(|e| SessionError::Io(format!("cannot create {}: {e}", dir.display())))?;
+    let path = dir.join(format!("{}-of-{}.json", shard.index, shard.count));
+    let text = serde_json::to_vec_pretty(&file).map_err(|e| SessionError::Io(e.to_string()))?;
+    write_atomic(&path, &text).map_err(|e| SessionError::Io(format!("cannot write {}: {e}", path.display())))?;
+    // The last shard to finish finds every file and writes the tables.
+    match gather(&[out_dir.to_path_buf()], Some(&identity)) {
+        Ok(merged) => {
+            write_tables(&merged.axes, &merged.rows, out_dir, merged.columns.as_deref())?;
+            Ok(Swept { rows: merged.rows, merged: true })
+        }
+        Err(_) => Ok(Swept { rows: file.rows, merged: false }),
+    }
+}
+
+/// The rows a sweep (or shard) ran, and whether they are the whole sweep's, whose tables
+/// were written.
+pub struct Swept {
+    pub rows: Vec<SweepRow>,
+    pub merged: bool,
+}
+
+/// The shards of one sweep, merged: its axes, columns and every row in the product's order.
+pub struct Merged {
+    pub axes: Vec<Axis>,
+    pub columns: Option<Vec<String>>,
+    pub rows: Vec<SweepRow>,
+}
+
+/// Merge the shard files in `dirs` (each `DIR/shards/*.json`) into the tables an unsharded
+/// sweep writes, in the first folder. Every shard of one sweep must be there.
+pub fn merge(dirs: &[PathBuf]) -> Result<Merged, SessionError> {
+    let first = dirs.first().ok_or_else(|| SessionError::Usage("--merge needs at least one folder".into()))?;
+    let merged = gather(dirs, None).map_err(SessionError::Usage)?;
+    write_tables(&merged.axes, &merged.rows, first, merged.columns.as_deref())?;
+    Ok(merged)
+}
+
+/// Read the shard files of `dirs` (of the sweep `identity`, or of the one sweep they hold)
+/// and check they are all of it, each variant once.
+fn gather(dirs: &[PathBuf], identity: Option<&str>) -> Result<Merged, String> {
+    let mut files: Vec<(PathBuf, ShardFile)> = Vec::new();
+    for dir in dirs {
+        let shards = dir.join("shards");
+        let entries = std::fs::read_dir(&shards).map_err(|e| format!("cannot list {}: {e}", shards.display()))?;
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if path.extension().is_some_and(|e| e == "json") {
+                let bytes = std::fs::read(&path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+                let file: ShardFile = serde_json::from_slice(&bytes)
+                    .map_err(|e| format!("{} is not a shard file of bssrdf sweep: {e}", path.display()))?;
+                if identity.is_none_or(|id| id == file.sweep) {
+                    files.push((path, file));
+                }
+            }
+        }
+    }
+    let Some((_, head)) = files.first() else { return Err("no shard files found".into()) };
+    let (sweep, shards, variants) = (head.sweep.clone(), head.shards, head.variants);
+    if let Some((path, _)) = files.iter().find(|(_, f)| f.sweep != sweep || f.shards != shards) {
+        return Err(format!(
+            "{} is of another sweep (or another number of shards) than {}; merge the shards of one sweep",
+            path.display(),
+            files[0].0.display()
+        ));
+    }
+    let present: BTreeSet<usize> = files.iter().map(|(_, f)| f.shard).collect();
+    let missing: Vec<String> = (1..=shards).filter(|s| !present.contains(s)).map(|s| format!("{s}/{shards}")).collect();
+    if !missing.is_empty() {
+        return Err(format!("the shards {} have not written their rows yet", missing.join(", ")));
+    }
+    let (axes, columns) = (head.axes.clone(), head.columns.clone());
+    let mut rows: Vec<SweepRow> = Vec::new();
+    let mut seen = BTreeSet::new();
+    for (_, file) in files {
+        for row in file.rows {
+            if seen.insert(row.index) {
+                rows.push(row);
+            }
+        }
+    }
+    if rows.len() != variants {
+        return Err(format!("the shards hold {} of the sweep's {variants} variants", rows.len()));
+    }
+    rows.sort_by_key(|r| r.index);
+    Ok(Merged { axes, columns, rows })
+}
+
+/// `sweep.csv` (every field, or `columns`) and `sweep.md` in `out_dir`.
+fn write_tables(
+    axes: &[Axis],
+    rows: &[SweepRow],
+    out_dir: &Path,
+    columns: Option<&[String]>,
+) -> Result<(), SessionError> {
     let all: Vec<&String> = rows.iter().flat_map(|r| r.fields.keys()).collect::<BTreeSet<_>>().into_iter().collect();
     let requested_columns = columns;
     let columns: Vec<&String> = match columns {
@@ -219,7 +382,7 @@ pub fn sweep(
         csv.push_str(&csv_field(c));
     }
     csv.push('\n');
-    for r in &rows {
+    for r in rows {
         csv.push_str(&csv_field(&r.variant));
         for v in &r.values {
             csv.push(',');
@@ -234,7 +397,7 @@ pub fn sweep(
     let path = out_dir.join("sweep.csv");
     write_atomic(&path, csv.as_bytes())
         .map_err(|e| SessionError::Io(format!("cannot write {}: {e}", path.display())))?;
-    let table = shown_table(axes, &rows, requested_columns);
+    let table = shown_table(axes, rows, requested_columns);
     let mut md = String::new();
     for (n, line) in table.iter().enumerate() {
         md.push('|');
@@ -247,9 +410,7 @@ pub fn sweep(
         }
     }
     let path = out_dir.join("sweep.md");
-    write_atomic(&path, md.as_bytes())
-        .map_err(|e| SessionError::Io(format!("cannot write {}: {e}", path.display())))?;
-    Ok(rows)
+    write_atomic(&path, md.as_bytes()).map_err(|e| SessionError::Io(format!("cannot write {}: {e}", path.display())))
 }
 
 /// The table `sweep.md` and `sweep.html` show, header first: the variant, the axes' values
@@ -429,5 +590,25 @@ pub fn flatten(prefix: &str, value: &serde_json::Value, out: &mut BTreeMap<Strin
             }
         }
         _ => {}
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_are_disjoint_slices_that_cover_every_variant() {
+        for count in 1..6 {
+            let shards: Vec<Shard> =
+                (1..=count).map(|index| Shard::parse(&format!("{index}/{count}")).unwrap()).collect();
+            for v in 0..23 {
+                assert_eq!(shards.iter().filter(|s| s.owns(v)).count(), 1, "variant {v} of {count} shards");
+            }
+        }
+        for bad in ["0/2", "3/2", "1/0", "a/b", "2", ""] {
+            let e = Shard::parse(bad).unwrap_err();
+            assert!(e.contains("expected I/N"), "{bad}: {e}");
+        }
     }
 }

@@ -300,8 +300,10 @@ fn sweep_runs_shared_nodes_once_and_tabulates_json_outputs() {
         bssrdf::sweep::Axis::vary("sum.bias=0,1,2").unwrap(),
         bssrdf::sweep::Axis::swap_each("big=times_ten,times_hundred").unwrap(),
     ];
-    let rows = bssrdf::sweep::sweep(&session, &s.request(&[], &[]), &axes, &s.config("unused"), &s.path("sweep"), None)
-        .unwrap();
+    let rows =
+        bssrdf::sweep::sweep(&session, &s.request(&[], &[]), &axes, &s.config("unused"), &s.path("sweep"), None, None)
+            .unwrap()
+            .rows;
     assert_eq!(rows.len(), 6);
     // `a` and `b` ran in the first variant only; every later variant reuses them.
     assert!(rows[1..].iter().all(|r| r.ran <= 4), "{:?}", rows.iter().map(|r| r.ran).collect::<Vec<_>>());
@@ -388,11 +390,18 @@ fn hashing_a_folder_with_a_fifo_and_a_link_loop_ends_and_still_sees_its_files() 
 fn sweep_values_that_make_the_same_folder_name_are_refused_before_anything_runs() {
     let s = Scratch::with_graph(DIAMOND);
     let axes = [bssrdf::sweep::Axis::vary(r#"save_sum.name="x y","x_y""#).unwrap()];
-    let err =
-        bssrdf::sweep::sweep(&s.session(), &s.request(&[], &[]), &axes, &s.config("unused"), &s.path("sweep"), None)
-            .map(|_| ())
-            .unwrap_err()
-            .to_string();
+    let err = bssrdf::sweep::sweep(
+        &s.session(),
+        &s.request(&[], &[]),
+        &axes,
+        &s.config("unused"),
+        &s.path("sweep"),
+        None,
+        None,
+    )
+    .map(|_| ())
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("`save_sum.name=\"x y\"` and `save_sum.name=\"x_y\"` would both be written to the folder `save_sum.name-_x_y_`"), "{err}");
     assert!(!s.path("sweep").exists(), "a variant ran before the collision was refused");
 }

@@ -328,7 +328,7 @@ fn sweep_bases(graph: &str, other: bssrdf::sweep::Axis) -> (tempfile::TempDir, V
     let axes = [bssrdf::sweep::Axis::swap_each(&format!("basis={}", BASES.join(","))).unwrap(), other];
     let request = session.request(repo().join(graph), &[], &[]);
     let config = RunConfig { cache_dir: Some(tmp.path().join("cache")), ..Default::default() };
-    let rows = bssrdf::sweep::sweep(&session, &request, &axes, &config, tmp.path(), None).unwrap();
+    let rows = bssrdf::sweep::sweep(&session, &request, &axes, &config, tmp.path(), None, None).unwrap().rows;
     (tmp, rows)
 }
 

@@ -9,6 +9,7 @@ mod golden;
 mod relight;
 mod report;
 mod scenes;
+mod shards;
 mod single;
 mod support;
 mod validation;

@@ -188,8 +188,10 @@ fn every_variant_of_a_sweep_lists_the_warnings_of_its_shared_nodes() {
     let s = Scratch::with_graph(CHAIN);
     let session = s.session();
     let axes = [bssrdf::sweep::Axis::vary("sum.bias=0,1,2").unwrap()];
-    let rows = bssrdf::sweep::sweep(&session, &s.request(&[], &[]), &axes, &s.config("unused"), &s.path("sweep"), None)
-        .unwrap();
+    let rows =
+        bssrdf::sweep::sweep(&session, &s.request(&[], &[]), &axes, &s.config("unused"), &s.path("sweep"), None, None)
+            .unwrap()
+            .rows;
     assert_eq!(rows.len(), 3);
     assert!(rows[1..].iter().all(|r| r.ran <= 4), "`doubt` runs once");
     for r in &rows {
