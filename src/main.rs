@@ -41,6 +41,10 @@ struct CacheArgs {
     /// Run everything and store nothing.
     #[arg(long)]
     no_cache: bool,
+    /// A shared tier behind the cache folder: s3://BUCKET/PREFIX (and S3-compatible stores:
+    /// AWS_ENDPOINT), gs://, az://, https://; credentials from the environment.
+    #[arg(long, value_name = "URL", conflicts_with = "no_cache")]
+    cache_url: Option<String>,
 }
 
 #[derive(Subcommand)]
@@ -187,6 +191,7 @@ fn config(cache: &CacheArgs, out: Option<PathBuf>) -> RunConfig {
         no_cache: cache.no_cache,
         out_dir: out,
         progress: std::io::stderr().is_terminal(),
+        cache_url: cache.cache_url.clone(),
     }
 }
 

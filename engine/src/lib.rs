@@ -33,6 +33,7 @@ pub mod graph;
 pub mod key;
 pub mod lease;
 pub mod outdir;
+pub mod remote;
 pub mod session;
 pub mod spans;
 pub mod store;

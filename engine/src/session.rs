@@ -43,6 +43,8 @@ pub struct RunConfig {
     /// Default: `out/` beside the graph.
     pub out_dir: Option<PathBuf>,
     pub progress: bool,
+    /// A remote tier behind the cache folder ([`crate::remote`]): `s3://bucket/prefix`, ...
+    pub cache_url: Option<String>,
 }
 
 #[derive(Debug)]
@@ -123,9 +125,15 @@ impl Session {
             return Ok(None);
         }
         let dir = self.cache_dir(request, config);
-        Store::open(&dir)
-            .map(Some)
-            .map_err(|e| SessionError::Io(format!("cannot open the cache folder {}: {e}", dir.display())))
+        let store = Store::open(&dir)
+            .map_err(|e| SessionError::Io(format!("cannot open the cache folder {}: {e}", dir.display())))?;
+        match &config.cache_url {
+            None => Ok(Some(store)),
+            Some(url) => {
+                let remote = crate::remote::Remote::open(url).map_err(SessionError::Usage)?;
+                Ok(Some(store.with_remote(std::sync::Arc::new(remote))))
+            }
+        }
     }
 
     /// Plan, run, and write outputs and `run.json` into the output folder.

@@ -87,6 +87,8 @@ pub enum EntryState {
 
 pub struct Store {
     root: PathBuf,
+    /// The shared tier behind this folder ([`crate::remote`]), if any.
+    remote: Option<std::sync::Arc<crate::remote::Remote>>,
 }
 
 /// Why an entry could not be read.
@@ -118,7 +120,41 @@ impl Store {
     pub fn open(root: impl Into<PathBuf>) -> std::io::Result<Store> {
         let root = root.into();
         fs::create_dir_all(root.join("objects"))?;
-        Ok(Store { root })
+        Ok(Store { root, remote: None })
+    }
+
+    /// This store with `remote` behind it: local misses are looked up there, and entries
+    /// written are uploaded to it.
+    pub fn with_remote(self, remote: std::sync::Arc<crate::remote::Remote>) -> Store {
+        Store { remote: Some(remote), ..self }
+    }
+
+    /// The name of `key`'s entry below the root, as the remote tier names it too.
+    fn entry_name(key: &Key) -> String {
+        let hex = key.hex();
+        format!("objects/{}/{hex}", &hex[..2])
+    }
+
+    /// Copy `key`'s entry from the remote tier into this folder; whether one came. The copy
+    /// is read and checked as any local entry is.
+    fn fetch(&self, key: &Key) -> bool {
+        let Some(remote) = &self.remote else { return false };
+        match remote.get(&Self::entry_name(key)) {
+            Ok(Some(bytes)) => write_atomic(&self.entry_path(key), &bytes).is_ok(),
+            Ok(None) => false,
+            Err(e) => {
+                tracing::warn!("the remote cache {}: cannot read {}: {e}", remote.url(), Self::entry_name(key));
+                false
+            }
+        }
+    }
+
+    /// Upload an entry's bytes to the remote tier.
+    fn upload(&self, key: &Key, bytes: Vec<u8>) -> std::io::Result<()> {
+        let Some(remote) = &self.remote else { return Ok(()) };
+        remote
+            .put(&Self::entry_name(key), bytes)
+            .map_err(|e| std::io::Error::other(format!("the remote cache {}: cannot write: {e}", remote.url())))
     }
 
     pub fn root(&self) -> &Path {
@@ -153,6 +189,7 @@ impl Store {
         let path = self.entry_path(key);
         let bytes = match fs::read(&path) {
             Ok(b) => b,
+            Err(_) if self.fetch(key) => fs::read(&path).map_err(|_| Miss::Absent)?,
             Err(_) => return Err(Miss::Absent),
         };
         let decoded = decode_meta(&bytes, key).and_then(|(meta, rest)| {
@@ -173,7 +210,11 @@ impl Store {
     /// it refreshes the entry for gc, since the results downstream need it to be keyed.
     pub fn meta(&self, key: &Key) -> Result<Meta, Miss> {
         let path = self.entry_path(key);
-        let mut file = fs::File::open(&path).map_err(|_| Miss::Absent)?;
+        let mut file = match fs::File::open(&path) {
+            Ok(f) => f,
+            Err(_) if self.fetch(key) => fs::File::open(&path).map_err(|_| Miss::Absent)?,
+            Err(_) => return Err(Miss::Absent),
+        };
         // The header and the first section's header, then that section.
         let mut head = vec![0u8; HEADER + SECTION_HEADER];
         let mut got = 0;
@@ -214,7 +255,13 @@ impl Store {
     /// existing current-format entry for the key is left as it is; an older one is replaced.
     pub fn put(&self, key: &Key, outputs: &StoredOutputs, meta: &Meta) -> std::io::Result<()> {
         if self.contains(key) {
-            return Ok(());
+            // Made before this folder had a remote tier behind it, perhaps: share it now.
+            return match &self.remote {
+                Some(remote) if !remote.has(&Self::entry_name(key)).unwrap_or(true) => {
+                    self.upload(key, fs::read(self.entry_path(key))?)
+                }
+                _ => Ok(()),
+            };
         }
         let digest_bytes = postcard::to_stdvec(meta).map_err(std::io::Error::other)?;
         let payload = postcard::to_stdvec(outputs).map_err(std::io::Error::other)?;
@@ -226,7 +273,8 @@ impl Store {
             bytes.extend_from_slice(blake3::hash(part).as_bytes());
             bytes.extend_from_slice(part);
         }
-        write_atomic(&self.entry_path(key), &bytes)
+        write_atomic(&self.entry_path(key), &bytes)?;
+        self.upload(key, bytes)
     }
 
     fn fingerprint_path(&self, key: &Key) -> PathBuf {

@@ -317,6 +317,7 @@ fn the_json_catalogue_gives_every_default_in_its_own_type() {
                 "string" | "path" | "folder" => default.is_string(),
                 "(x, y, z)" => numbers(3) && default.as_array().unwrap().len() == 3,
                 "[float, ...]" => numbers(0),
+                "[string, ...]" | "[path, ...]" => default.as_array().is_some_and(|a| a.iter().all(|x| x.is_string())),
                 _ if ty.starts_with("one of ") => default.is_string(),
                 _ => panic!("a parameter type the test does not know: {ty}"),
             };
@@ -324,7 +325,7 @@ fn the_json_catalogue_gives_every_default_in_its_own_type() {
             seen.insert(ty.split(' ').next().unwrap().to_string());
         }
     }
-    for ty in ["int", "float", "bool", "string", "path", "one", "(x,", "[float,"] {
+    for ty in ["int", "float", "bool", "string", "path", "one", "(x,", "[float,", "[string,", "[path,"] {
         assert!(seen.contains(ty), "no parameter of type {ty}: {seen:?}");
     }
     let one = bssrdf(&["nodes", "qmr_solve", "--json"], &repo());

@@ -7,6 +7,7 @@ mod failures;
 mod fuzz;
 mod golden;
 mod relight;
+mod remote;
 mod report;
 mod scenes;
 mod shards;
