@@ -104,6 +104,10 @@ enum Command {
         /// NODE=KIND1,KIND2,...
         #[arg(long = "swap-each", value_name = "NODE=KIND1,KIND2,...")]
         swap_each: Vec<String>,
+        /// A data set as an axis: NODE.PARAM=FILE (one value per line) or FILE (a CSV whose
+        /// header names a NODE.PARAM per column; one variant per row)
+        #[arg(long = "dataset", value_name = "[NODE.PARAM=]FILE")]
+        dataset: Vec<String>,
         #[command(flatten)]
         overrides: Overrides,
         /// Only these columns, in this order, in sweep.csv and sweep.md (default: every field in the CSV; status, time, cached nodes and the results that differ in the Markdown)
@@ -240,7 +244,7 @@ fn run(command: Command) -> Result<ExitCode> {
             say(format_args!("{}", bssrdf::dot::to_dot(&plan)))?;
             Ok(ExitCode::SUCCESS)
         }
-        Command::Sweep { graph, shard, merge, vary, swap_each, overrides, columns, out, cache } => {
+        Command::Sweep { graph, shard, merge, vary, swap_each, dataset, overrides, columns, out, cache } => {
             if !merge.is_empty() {
                 let merged = bssrdf::sweep::merge(&merge).map_err(report)?;
                 let out = &merge[0];
@@ -259,6 +263,9 @@ fn run(command: Command) -> Result<ExitCode> {
             }
             for s in &swap_each {
                 axes.push(Axis::swap_each(s).map_err(|e| anyhow!("--swap-each {e}"))?);
+            }
+            for d in &dataset {
+                axes.push(Axis::dataset(d).map_err(|e| anyhow!("--dataset {e}"))?);
             }
             let request = session.request(&graph, &overrides.sets, &overrides.swaps);
             let swept =

@@ -33,9 +33,77 @@ pub struct Axis {
     pub name: String,
     pub values: Vec<String>,
     pub swap: bool,
+    /// More parameters set with this axis, value for value: the other columns of a data set.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub linked: Vec<(String, Vec<String>)>,
 }
 
 impl Axis {
+    /// `--dataset NODE.PARAM=FILE` (one value per line) or `--dataset FILE` (a CSV whose header
+    /// names a NODE.PARAM per column, one variant per row). Blank lines and lines starting
+    /// with `#` are skipped; a value that is a relative path to a file or folder beside the
+    /// data set is made absolute, so the data set can be used from any folder.
+    pub fn dataset(spec: &str) -> Result<Axis, String> {
+        let (param, file) = match spec.split_once('=') {
+            Some((param, file)) if param.contains('.') => (Some(param.to_string()), file),
+            _ => (None, spec),
+        };
+        let text = std::fs::read_to_string(file).map_err(|e| format!("`{file}`: cannot read the data set: {e}"))?;
+        let base = Path::new(file).parent().unwrap_or(Path::new(""));
+        let resolve = |v: &str| {
+            let v = v.trim();
+            let beside = base.join(v);
+            if !v.is_empty() && Path::new(v).is_relative() && beside.exists() {
+                beside.display().to_string()
+            } else {
+                v.to_string()
+            }
+        };
+        let mut lines = text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#'));
+        let (names, rows): (Vec<String>, Vec<Vec<String>>) = match param {
+            Some(param) => (vec![param], lines.map(|l| vec![resolve(l)]).collect()),
+            None => {
+                let header = lines.next().ok_or_else(|| format!("`{file}`: the data set is empty"))?;
+                let names: Vec<String> = split_top_level(header).into_iter().map(|n| n.trim().to_string()).collect();
+                if let Some(bad) = names.iter().find(|n| !n.contains('.')) {
+                    return Err(format!(
+                        "`{file}`: the header's column `{bad}` is not NODE.PARAM; a CSV data set names the parameter \
+                         of each column in its first line (or use --dataset NODE.PARAM={file} for one value per line)"
+                    ));
+                }
+                let mut rows = Vec::new();
+                for (k, line) in lines.enumerate() {
+                    let row: Vec<String> = split_top_level(line).iter().map(|v| resolve(v)).collect();
+                    if row.len() != names.len() {
+                        return Err(format!(
+                            "`{file}`: row {} has {} values for the {} columns of the header",
+                            k + 1,
+                            row.len(),
+                            names.len()
+                        ));
+                    }
+                    rows.push(row);
+                }
+                (names, rows)
+            }
+        };
+        if rows.is_empty() {
+            return Err(format!("`{file}`: the data set has no rows"));
+        }
+        let column = |c: usize| rows.iter().map(|r| r[c].clone()).collect::<Vec<_>>();
+        Ok(Axis {
+            name: names[0].clone(),
+            values: column(0),
+            swap: false,
+            linked: (1..names.len()).map(|c| (names[c].clone(), column(c))).collect(),
+        })
+    }
+
+    /// The sweep table's columns of this axis: its parameter and the linked ones.
+    fn columns(&self) -> impl Iterator<Item = &String> {
+        std::iter::once(&self.name).chain(self.linked.iter().map(|(n, _)| n))
+    }
+
     pub fn vary(spec: &str) -> Result<Axis, String> {
         Self::parse(spec, false, "--vary NODE.PARAM=V1,V2,...")
     }
@@ -48,7 +116,7 @@ impl Axis {
         if values.is_empty() || values.iter().any(|v| v.is_empty()) {
             return Err(format!("`{spec}`: expected {usage} with no empty value"));
         }
-        Ok(Axis { name: name.to_string(), values, swap })
+        Ok(Axis { name: name.to_string(), values, swap, linked: Vec::new() })
     }
 }
 
@@ -156,6 +224,12 @@ fn variants(base: &Request, axes: &[Axis]) -> Result<Vec<Variant>, SessionError>
             settings.push(setting);
             label.push(format!("{}-{}", axis.name, value));
             values.push(value.clone());
+            for (name, linked) in &axis.linked {
+                let setting = format!("{name}={}", linked[v]);
+                request.sets.push(setting.clone());
+                settings.push(setting);
+                values.push(linked[v].clone());
+            }
         }
         let name: String = label
             .join("__")
@@ -186,7 +260,7 @@ pub fn sweep(
     shard: Option<Shard>,
 ) -> Result<Swept, SessionError> {
     if axes.is_empty() {
-        return Err(SessionError::Usage("sweep needs at least one --vary or --swap-each".into()));
+        return Err(SessionError::Usage("sweep needs at least one --vary, --swap-each or --dataset".into()));
     }
     let store = session.open_store(base, config)?;
     let mut rows = Vec::new();
@@ -373,9 +447,9 @@ fn write_tables(
         None => all.clone(),
     };
     let mut csv = String::from("variant");
-    for a in axes {
+    for name in axes.iter().flat_map(Axis::columns) {
         csv.push(',');
-        csv.push_str(&csv_field(&a.name));
+        csv.push_str(&csv_field(name));
     }
     for c in &columns {
         csv.push(',');
@@ -422,7 +496,7 @@ fn shown_table(axes: &[Axis], rows: &[SweepRow], requested: Option<&[String]>) -
         None => headline_columns(rows, &all),
     };
     let header = std::iter::once("variant".to_string())
-        .chain(axes.iter().map(|a| a.name.clone()))
+        .chain(axes.iter().flat_map(Axis::columns).cloned())
         .chain(columns.iter().map(|c| c.to_string()))
         .collect();
     let body = rows.iter().map(|r| {
@@ -596,6 +670,27 @@ pub fn flatten(prefix: &str, value: &serde_json::Value, out: &mut BTreeMap<Strin
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_data_set_is_one_axis_of_linked_columns_with_paths_beside_it_made_absolute() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::create_dir(dir.path().join("capture-a")).unwrap();
+        let csv = dir.path().join("set.csv");
+        std::fs::write(&csv, "# two captures\ncapture.dir, basis.count\ncapture-a, 10\n\nelsewhere, \"(1, 2)\"\n")
+            .unwrap();
+        let axis = Axis::dataset(&csv.display().to_string()).unwrap();
+        assert_eq!(axis.name, "capture.dir");
+        assert_eq!(axis.values, [dir.path().join("capture-a").display().to_string(), "elsewhere".to_string()]);
+        assert_eq!(axis.linked, [("basis.count".to_string(), vec!["10".to_string(), "\"(1, 2)\"".to_string()])]);
+        let list = dir.path().join("list.txt");
+        std::fs::write(&list, "capture-a\nb\n").unwrap();
+        let axis = Axis::dataset(&format!("image.path={}", list.display())).unwrap();
+        assert_eq!((axis.name.as_str(), axis.values.len(), axis.linked.len()), ("image.path", 2, 0));
+        std::fs::write(&csv, "dir,basis.count\na,1\n").unwrap();
+        assert!(Axis::dataset(&csv.display().to_string()).unwrap_err().contains("column `dir` is not NODE.PARAM"));
+        std::fs::write(&csv, "capture.dir,basis.count\na\n").unwrap();
+        assert!(Axis::dataset(&csv.display().to_string()).unwrap_err().contains("row 1 has 1 values"));
+    }
 
     #[test]
     fn shards_are_disjoint_slices_that_cover_every_variant() {

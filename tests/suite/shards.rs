@@ -109,3 +109,24 @@ fn merging_needs_every_shard_and_says_which_are_missing() {
     assert_eq!(merged.rows.iter().map(|r| r.index).collect::<Vec<_>>(), [0, 1, 2, 3]);
     assert!(out.join("sweep.csv").is_file());
 }
+
+#[test]
+fn a_data_set_is_an_axis_whose_rows_are_variants() {
+    let tmp = tempfile::tempdir().unwrap();
+    let csv = tmp.path().join("materials.csv");
+    std::fs::write(&csv, "material.material,basis.count\nmarble,8\nskin1,10\nketchup,12\n").unwrap();
+    let session = session();
+    let axes = [Axis::dataset(&csv.display().to_string()).unwrap()];
+    let config = RunConfig { cache_dir: Some(tmp.path().join("cache")), ..Default::default() };
+    let request = session.request(graph(), &[], &[]);
+    let out = tmp.path().join("out");
+    let swept = bssrdf::sweep::sweep(&session, &request, &axes, &config, &out, None, None).unwrap();
+    assert_eq!(swept.rows.len(), 3, "one variant per row, not the product");
+    let table = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    let header = table.lines().next().unwrap();
+    assert!(header.starts_with("variant,material.material,basis.count,"), "{header}");
+    assert!(table.lines().nth(2).unwrap().starts_with("material.material-skin1,skin1,10,"), "{table}");
+    // Each row set both of its parameters.
+    let counts: Vec<String> = swept.rows.iter().map(|r| r.fields["solve.channels.r.kept_columns"].clone()).collect();
+    assert_eq!(counts, ["8", "10", "12"]);
+}
