@@ -12,6 +12,7 @@ mod report;
 mod scenes;
 mod shards;
 mod single;
+mod slurm;
 mod support;
 mod validation;
 mod warnings;
