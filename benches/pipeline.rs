@@ -13,6 +13,8 @@ fn session() -> Session {
 }
 
 fn controlled(c: &mut Criterion) {
+    // Figures are only comparable on the same CPU and instruction set: say which.
+    eprintln!("CPU: {}", bssrdf_nodes::pairs::describe_cpu());
     let session = session();
     let graph = concat!(env!("CARGO_MANIFEST_DIR"), "/graphs/controlled.ron");
     let out = tempfile::tempdir().unwrap();

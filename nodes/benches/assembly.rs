@@ -19,6 +19,8 @@ use common::run;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 
 fn bench(c: &mut Criterion) {
+    // Figures are only comparable on the same CPU and instruction set: say which.
+    eprintln!("CPU: {}", bssrdf_nodes::pairs::describe_cpu());
     let geometry = run(&AnalyticSurface, &[], &[]);
     let (surface, matte) = (&geometry["surface"], &geometry["matte"]);
     let key = ron::Value::Seq(vec![

@@ -29,6 +29,8 @@ fn num(x: f64) -> ron::Value {
 }
 
 fn bench(c: &mut Criterion) {
+    // Figures are only comparable on the same CPU and instruction set: say which.
+    eprintln!("CPU: {}", bssrdf_nodes::pairs::describe_cpu());
     let sphere = [
         ("shape", ron::Value::String("sphere".into())),
         ("radii", ron::Value::Seq(vec![num(12.0), num(12.0), num(12.0)])),

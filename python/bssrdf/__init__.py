@@ -91,17 +91,18 @@ def _overrides(set, swap):
     return sets, swaps
 
 
-def run(graph, set=None, swap=None, out=None, cache_dir=None, outputs=None):
+def run(graph, set=None, swap=None, out=None, cache_dir=None, outputs=None, cache_url=None):
     """Run `graph` (a RON file) with `set` ({"node.param": value}) and `swap` ({"node": kind})
     overrides, as `bssrdf run` does. `out`: a folder to write the outputs and run.json into
     (none by default); `cache_dir`: the cache (default: .bssrdf-cache beside the graph);
+    `cache_url`: a shared tier behind it, as `--cache-url` (s3://BUCKET/PREFIX, ...);
     `outputs`: the "node.port" values to return (default: every port of every node).
     Each node's warnings are issued as NodeWarning (and listed in `Result.warnings`).
     Raises GraphError for an invalid graph and RunError when a node fails."""
     sets, swaps = _overrides(set, swap)
     try:
         text, values, error = _bssrdf.run(str(graph), sets, swaps, None if out is None else str(out),
-                                          None if cache_dir is None else str(cache_dir), outputs)
+                                          None if cache_dir is None else str(cache_dir), cache_url, outputs)
     except ValueError as e:
         raise GraphError(str(e)) from None
     result = Result(json.loads(text), dict(values))

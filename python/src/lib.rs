@@ -249,7 +249,8 @@ fn check(py: Python, graph: PathBuf, sets: Vec<String>, swaps: Vec<String>) -> S
 
 /// Run a graph. Returns (report JSON text, outputs by "node.port", error message or None).
 #[pyfunction]
-#[pyo3(signature = (graph, sets, swaps, out, cache_dir, outputs))]
+#[pyo3(signature = (graph, sets, swaps, out, cache_dir, cache_url, outputs))]
+#[allow(clippy::too_many_arguments)]
 fn run<'py>(
     py: Python<'py>,
     graph: PathBuf,
@@ -257,9 +258,11 @@ fn run<'py>(
     swaps: Vec<String>,
     out: Option<PathBuf>,
     cache_dir: Option<PathBuf>,
+    cache_url: Option<String>,
     outputs: Option<Vec<String>>,
 ) -> PyResult<(String, Bound<'py, PyDict>, Option<String>)> {
-    let ran = py.detach(|| run_graph(&graph, &sets, &swaps, out.as_deref(), cache_dir.as_deref(), outputs.as_deref()));
+    let cache = Cache { dir: cache_dir, url: cache_url };
+    let ran = py.detach(|| run_graph(&graph, &sets, &swaps, out.as_deref(), &cache, outputs.as_deref()));
     let (report, targets, error) = ran.map_err(PyValueError::new_err)?;
     let values = PyDict::new(py);
     for (name, value) in targets {
@@ -270,12 +273,18 @@ fn run<'py>(
 
 type Ran = (String, Vec<(String, Arc<Value>)>, Option<String>);
 
+/// Where a run keeps its results: the local folder and the remote tier behind it.
+struct Cache {
+    dir: Option<PathBuf>,
+    url: Option<String>,
+}
+
 fn run_graph(
     graph: &Path,
     sets: &[String],
     swaps: &[String],
     out: Option<&Path>,
-    cache_dir: Option<&Path>,
+    cache: &Cache,
     wanted: Option<&[String]>,
 ) -> Result<Ran, String> {
     let session = session(None);
@@ -304,7 +313,7 @@ fn run_graph(
     targets.sort();
     targets.dedup();
     plan.targets = targets;
-    let config = RunConfig { cache_dir: cache_dir.map(Path::to_path_buf), ..Default::default() };
+    let config = RunConfig { cache_dir: cache.dir.clone(), cache_url: cache.url.clone(), ..Default::default() };
     let store = session.open_store(&request, &config).map_err(|e| e.to_string())?;
     let outcome = execute::run(&plan, &RunOptions { store: store.as_ref(), progress: false });
     let (report, values, error) = match outcome {

@@ -510,3 +510,29 @@ fn a_sweep_prints_one_line_per_variant_and_overlays_their_profiles() {
         assert!(png.pixels().filter(|p| p.0 != [255, 255, 255]).count() > 1000, "{plot}");
     }
 }
+
+/// The portable build of the pair kernels (no SIMD dispatch, `BSSRDF_SIMD=portable`) gives the
+/// vector builds' result: the same profile and dipole to rounding.
+#[test]
+fn the_portable_kernels_give_the_vector_kernels_result() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = |simd: &str| -> serde_json::Value {
+        let out = tmp.path().join(simd);
+        let o = Command::new(env!("CARGO_BIN_EXE_bssrdf"))
+            .args(["run", "graphs/controlled.ron", "--no-cache", "--out"])
+            .arg(&out)
+            .current_dir(repo())
+            .env("BSSRDF_SIMD", simd)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{simd}: {}", stderr(&o));
+        serde_json::from_slice(&std::fs::read(out.join("dipole.json")).unwrap()).unwrap()
+    };
+    let (portable, vector) = (run("portable"), run("best"));
+    for field in ["reduced_albedo", "reduced_extinction_per_mm"] {
+        for c in 0..3 {
+            let (a, b) = (portable[field][c].as_f64().unwrap(), vector[field][c].as_f64().unwrap());
+            assert!((a - b).abs() <= 1e-6 * b.abs(), "{field}[{c}]: portable {a}, vector {b}");
+        }
+    }
+}

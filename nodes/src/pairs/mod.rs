@@ -48,7 +48,7 @@ mod weight_basis;
 
 pub use binner::{BinInfo, Binner};
 pub use moments::{LitPoints, MomentScatter, BLOCK_POINTS, HIST_COPIES};
-pub use simd::{dispatch, Kernel};
+pub use simd::{describe_cpu, dispatch, instruction_set, InstructionSet, Kernel};
 pub use table::{ProfileTable, TableRender, TableRow};
 pub use weight_basis::{WeightBasis, WEIGHT_BASIS_TOL};
 
