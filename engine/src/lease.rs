@@ -3,15 +3,16 @@
 //! a shared file system) compute each key once. The others wait for its entry and read it.
 //!
 //! A lease is a file `leases/<key hex>` created with `create_new` (atomic on local file
-//! systems and on NFS v3 and later), holding the holder's host and process for people
-//! reading it. While a run holds leases, one thread of the process touches them every
-//! [`BEAT`]; a lease not touched for [`STALE`] belongs to a run that died and is taken over.
+//! systems and on NFS v3 and later), holding the holder's host and process id. While a run
+//! holds leases, one thread of the process touches them every [`BEAT`]; a lease not touched
+//! for [`STALE`], or held by a process of this host that is gone (a run stopped with Ctrl-C),
+//! belongs to a run that died and is taken over.
 //! A run that cannot create lease files (a read-only cache) computes without them: leases
 //! only save work, a key's entry is correct whoever writes it (writes are atomic).
 
 use std::collections::BTreeSet;
 use std::fs;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Mutex, Once};
 use std::time::{Duration, SystemTime};
 
@@ -51,6 +52,14 @@ pub enum Claim {
     Theirs,
 }
 
+/// This machine's name, as lease files record their holder's.
+fn this_host() -> String {
+    fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .or_else(|_| std::env::var("HOSTNAME"))
+        .unwrap_or_else(|_| "unknown".into())
+}
+
 fn start_heartbeat() {
     HEARTBEAT.call_once(|| {
         std::thread::spawn(|| loop {
@@ -72,9 +81,21 @@ impl Store {
 
     /// Whether a live lease on `key` exists (another run is computing it).
     pub fn leased(&self, key: &Key) -> bool {
-        let Ok(meta) = fs::metadata(self.lease_path(key)) else { return false };
+        let path = self.lease_path(key);
+        let Ok(meta) = fs::metadata(&path) else { return false };
         let age = meta.modified().ok().and_then(|m| SystemTime::now().duration_since(m).ok());
-        age.is_none_or(|age| age < STALE)
+        if age.is_some_and(|age| age >= STALE) {
+            return false;
+        }
+        // A holder on this host whose process is gone died without releasing it.
+        let holder = fs::read_to_string(&path).unwrap_or_default();
+        let mut words = holder.split_whitespace();
+        match (words.next(), words.next(), words.next(), words.next()) {
+            (Some("host"), Some(host), Some("pid"), Some(pid)) if host == this_host() => {
+                Path::new("/proc").is_dir().then(|| Path::new("/proc").join(pid).exists()).unwrap_or(true)
+            }
+            _ => true,
+        }
     }
 
     /// Claim `key` for this run: the lease, unless another run holds a live one.
@@ -88,8 +109,7 @@ impl Store {
             match fs::File::create_new(&path) {
                 Ok(mut file) => {
                     use std::io::Write;
-                    let host = std::env::var("HOSTNAME").unwrap_or_default();
-                    let _ = writeln!(file, "host {host} pid {}", std::process::id());
+                    let _ = writeln!(file, "host {} pid {}", this_host(), std::process::id());
                     start_heartbeat();
                     HELD.lock().expect("not poisoned").insert(path.clone());
                     return Claim::Mine(Lease { path: Some(path) });
@@ -137,5 +157,23 @@ mod tests {
         fs::File::options().append(true).open(&path).unwrap().set_modified(old).unwrap();
         assert!(!store.leased(&key));
         assert!(matches!(store.claim(&key), Claim::Mine(_)), "a stale lease was not taken over");
+    }
+
+    #[test]
+    fn a_lease_of_a_process_that_is_gone_is_free_at_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let key = Key(*blake3::hash(b"interrupted").as_bytes());
+        fs::create_dir_all(dir.path().join("leases")).unwrap();
+        // A fresh lease of this host held by a process id that no process has.
+        let path = store.lease_path(&key);
+        fs::write(&path, format!("host {} pid 4194304999\n", this_host())).unwrap();
+        if Path::new("/proc").is_dir() {
+            assert!(!store.leased(&key));
+            assert!(matches!(store.claim(&key), Claim::Mine(_)));
+        }
+        // Another host's fresh lease is live: its process cannot be seen from here.
+        fs::write(&path, "host elsewhere pid 1\n").unwrap();
+        assert!(store.leased(&key));
     }
 }
