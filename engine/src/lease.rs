@@ -92,7 +92,7 @@ impl Store {
         let mut words = holder.split_whitespace();
         match (words.next(), words.next(), words.next(), words.next()) {
             (Some("host"), Some(host), Some("pid"), Some(pid)) if host == this_host() => {
-                Path::new("/proc").is_dir().then(|| Path::new("/proc").join(pid).exists()).unwrap_or(true)
+                !Path::new("/proc").is_dir() || Path::new("/proc").join(pid).exists()
             }
             _ => true,
         }
