@@ -442,22 +442,28 @@ mod tests {
         run(&CommandNode, &params, vec![("x", Value::Scalar(Scalar(2.5)))])
     }
 
+    fn mask() -> Value {
+        Value::from(crate::pairs::testing::sphere(15, 1.0, 6.0).mask)
+    }
+
+    /// `cp` of a mask input `m` to the output `output` ("name: type").
+    fn copy_mask(output: &str) -> Result<Outputs, NodeError> {
+        let port = output.split(':').next().unwrap();
+        let argv = ["cp".to_string(), "{input.m}".to_string(), format!("{{output.{port}}}")];
+        let params = [
+            ("inputs", list(&["m: mask"])),
+            ("outputs", list(&[output])),
+            ("argv", list(&argv.iter().map(String::as_str).collect::<Vec<_>>())),
+        ];
+        run(&CommandNode, &params, vec![("m", mask())])
+    }
+
     #[test]
     fn a_program_reads_its_inputs_and_writes_its_outputs() {
         let out = shell(r#"x=$(cat "$1"); echo "$x" > /dev/stderr; echo "[$x, 1]" > "$2.tmp"; echo 4.25 > "$2""#, &[])
             .unwrap();
         assert_eq!(out["y"], Value::Scalar(Scalar(4.25)));
-        let copy = run(
-            &CommandNode,
-            &[
-                ("inputs", list(&["m: mask"])),
-                ("outputs", list(&["n: mask"])),
-                ("argv", list(&["cp", "{input.m}", "{output.n}"])),
-            ],
-            vec![("m", Value::from(crate::pairs::testing::sphere(15, 1.0, 6.0).mask))],
-        )
-        .unwrap();
-        assert_eq!(copy["n"], Value::from(crate::pairs::testing::sphere(15, 1.0, 6.0).mask));
+        assert_eq!(copy_mask("n: mask").unwrap()["n"], mask());
     }
 
     #[test]
@@ -482,17 +488,7 @@ mod tests {
         let e = shell(r#"echo '"three"' > "$2""#, &[]).unwrap_err().message;
         assert!(e.contains("output `y` (scalar), which cannot be read") && e.contains("is not a number"), "{e}");
         // An output of another type than declared: a mask where a surface is due.
-        let e = run(
-            &CommandNode,
-            &[
-                ("inputs", list(&["m: mask"])),
-                ("outputs", list(&["s: surface"])),
-                ("argv", list(&["cp", "{input.m}", "{output.s}"])),
-            ],
-            vec![("m", Value::from(crate::pairs::testing::sphere(15, 1.0, 6.0).mask))],
-        )
-        .unwrap_err()
-        .message;
+        let e = copy_mask("s: surface").unwrap_err().message;
         assert!(e.contains("output `s` (surface), which cannot be read") && e.contains("s.exr"), "{e}");
     }
 
