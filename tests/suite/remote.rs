@@ -27,9 +27,11 @@ fn s3s_fs() -> Option<PathBuf> {
     if found.is_none() {
         assert!(
             std::env::var_os("BSSRDF_REQUIRE_S3").is_none(),
-            "s3s-fs is required here (BSSRDF_REQUIRE_S3 is set): cargo install s3s-fs --version 0.14.1 --features binary"
+            "s3s-fs is required here (BSSRDF_REQUIRE_S3 is set): cargo install --locked s3s-fs --version 0.14.1 --features binary"
         );
-        eprintln!("skipping: s3s-fs is not installed (cargo install s3s-fs --version 0.14.1 --features binary)");
+        eprintln!(
+            "skipping: s3s-fs is not installed (cargo install --locked s3s-fs --version 0.14.1 --features binary)"
+        );
     }
     found
 }
