@@ -196,7 +196,6 @@ enum Message {
     Shared {
         i: usize,
         seconds: f64,
-        meta: Meta,
         entry: Entry,
     },
     /// The other run's lease ended without an entry (it failed or died).
@@ -331,6 +330,15 @@ impl<'a> Coordinator<'a> {
         tracing::trace!("node `{}` ({}): key {} from {:?}", node.id, node.kind.kind(), key.hex(), print.inputs);
         self.keys[i] = Some(key);
         self.prints[i] = Some(print);
+        self.look_up(i, scope, tx);
+    }
+
+    /// Keyed node `i`: cached if the store has its entry, else it must run.
+    fn look_up<'s>(&mut self, i: usize, scope: &rayon::Scope<'s>, tx: &Sender<Message>)
+    where
+        'a: 's,
+    {
+        let key = self.keys[i].expect("keyed");
         let Some(store) = self.store else { return self.must_run(i, scope, tx) };
         match store.meta(&key) {
             Ok(meta) => {
@@ -416,8 +424,8 @@ impl<'a> Coordinator<'a> {
             };
             loop {
                 std::thread::sleep(LEASE_POLL);
-                if let (Ok(meta), Ok(entry)) = (store.meta(&key), store.get(&key)) {
-                    let _ = tx.send(Message::Shared { i, seconds: t.elapsed().as_secs_f64(), meta, entry });
+                if let Ok(entry) = store.get(&key) {
+                    let _ = tx.send(Message::Shared { i, seconds: t.elapsed().as_secs_f64(), entry });
                     return;
                 }
                 if !store.leased(&key) {
@@ -563,28 +571,19 @@ impl<'a> Coordinator<'a> {
         'a: 's,
     {
         match message {
-            Message::Loaded { i, seconds, result: Ok(entry) } => {
-                self.seconds[i] = seconds;
-                self.events.push(Event::Loaded(self.plan.nodes[i].id.clone()));
-                self.values[i] = Some(Arc::new(shelve(entry.outputs)));
-                self.state[i] = State::Done;
-                self.wake_readers(i, scope, tx);
-            }
+            Message::Loaded { i, seconds, result: Ok(entry) } => self.loaded(i, seconds, entry.outputs, scope, tx),
             Message::Loaded { i, result: Err(miss), .. } => {
                 // Damaged, or removed by a concurrent gc since its meta was read: recompute.
                 self.note_miss(i, &miss);
                 self.must_run(i, scope, tx);
             }
-            Message::Shared { i, seconds, meta, entry } => {
-                self.seconds[i] = seconds;
-                self.events.push(Event::Loaded(self.plan.nodes[i].id.clone()));
-                self.learn(i, meta, scope, tx);
-                self.values[i] = Some(Arc::new(shelve(entry.outputs)));
-                self.state[i] = State::Done;
-                self.wake_readers(i, scope, tx);
+            // Its digests were not known here yet: learn them first, then it is a loaded node.
+            Message::Shared { i, seconds, entry } => {
+                self.learn(i, entry.meta, scope, tx);
+                self.loaded(i, seconds, entry.outputs, scope, tx);
             }
             // Look it up again: the entry may have come after all; if not, claim it.
-            Message::LeaseFree { i } => self.key(i, scope, tx),
+            Message::LeaseFree { i } => self.look_up(i, scope, tx),
             Message::Ran { i, seconds, outcome, own, cache_warning } => {
                 // The entry is written (or could not be): the key is free for other runs.
                 self.leases[i] = None;
@@ -613,6 +612,24 @@ impl<'a> Coordinator<'a> {
                 }
             }
         }
+    }
+
+    /// `i`'s values were read from the cache: keep them and wake its readers.
+    fn loaded<'s>(
+        &mut self,
+        i: usize,
+        seconds: f64,
+        outputs: StoredOutputs,
+        scope: &rayon::Scope<'s>,
+        tx: &Sender<Message>,
+    ) where
+        'a: 's,
+    {
+        self.seconds[i] = seconds;
+        self.events.push(Event::Loaded(self.plan.nodes[i].id.clone()));
+        self.values[i] = Some(Arc::new(shelve(outputs)));
+        self.state[i] = State::Done;
+        self.wake_readers(i, scope, tx);
     }
 
     /// `i`'s values are here: start the nodes waiting for them.

@@ -136,9 +136,9 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
                         Origin::File => &graph_dir,
                         Origin::CommandLine => cwd,
                     };
-                    let resolve = |s: &str| match s.is_empty() {
-                        true => ron::Value::String(String::new()),
-                        false => ron::Value::String(base.join(s).display().to_string()),
+                    let resolve = |s: &str| {
+                        let resolved = if s.is_empty() { String::new() } else { base.join(s).display().to_string() };
+                        ron::Value::String(resolved)
                     };
                     match (&spec.ty, &value) {
                         (ParamType::Path | ParamType::Folder(_), ron::Value::String(s)) => value = resolve(s),
@@ -173,14 +173,19 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
                 _ => None,
             })
             .collect();
-        // Ports that parameters declare are only read from parameters that passed their check.
-        let ports = match checked {
-            Ok(()) => kind.ports(&params).unwrap_or_else(|e| {
-                diags.push(err(doc.pos(n.index, Some("params"), None), format!("node `{}` ({}): {e}", n.id, n.kind)));
-                Ports { inputs: kind.inputs(), outputs: kind.outputs() }
-            }),
-            Err(_) => Ports { inputs: kind.inputs(), outputs: kind.outputs() },
+        // Ports that parameters declare are only read from parameters that passed their check;
+        // otherwise (the problem is already reported) the kind's fixed ones stand in.
+        let declared = match checked {
+            Ok(()) => kind
+                .ports(&params)
+                .map_err(|e| {
+                    diags
+                        .push(err(doc.pos(n.index, Some("params"), None), format!("node `{}` ({}): {e}", n.id, n.kind)))
+                })
+                .ok(),
+            Err(_) => None,
         };
+        let ports = declared.unwrap_or_else(|| Ports { inputs: kind.inputs(), outputs: kind.outputs() });
         planned.push((n, kind.clone(), params, path_params, ports));
     }
 
@@ -200,7 +205,7 @@ pub fn validate(doc: &GraphDoc, registry: &Registry, cwd: &Path) -> Result<Plan,
     let mut edges: Vec<(usize, usize)> = Vec::new();
     let mut nodes = Vec::new();
     for (n, kind, params, path_params, ports) in planned {
-        let in_specs = ports.inputs.clone();
+        let in_specs = &ports.inputs;
         let mut inputs = BTreeMap::new();
         for (port, reference) in &n.inputs {
             let pos = doc.pos(n.index, Some("inputs"), Some(port));

@@ -332,13 +332,18 @@ fn run_graph(
 
 /// JSON text of a Python value, numpy arrays as lists.
 fn dumps(py: Python, obj: &Bound<PyAny>) -> PyResult<String> {
-    let helper = pyo3::types::PyModule::from_code(
-        py,
-        c"import json\ndef dumps(o):\n    return json.dumps(o, default=lambda x: x.tolist() if hasattr(x, 'tolist') else str(x))\n",
-        c"bssrdf_json.py",
-        c"bssrdf_json",
-    )?;
-    helper.getattr("dumps")?.call1((obj,))?.extract()
+    // Compiled once per process: every Python node's return value passes through it.
+    static DUMPS: pyo3::sync::PyOnceLock<Py<PyAny>> = pyo3::sync::PyOnceLock::new();
+    let dumps = DUMPS.get_or_try_init(py, || -> PyResult<Py<PyAny>> {
+        let helper = pyo3::types::PyModule::from_code(
+            py,
+            c"import json\ndef dumps(o):\n    return json.dumps(o, default=lambda x: x.tolist() if hasattr(x, 'tolist') else str(x))\n",
+            c"bssrdf_json.py",
+            c"bssrdf_json",
+        )?;
+        Ok(helper.getattr("dumps")?.unbind())
+    })?;
+    dumps.bind(py).call1((obj,))?.extract()
 }
 
 fn loads<'py>(py: Python<'py>, text: &str) -> PyResult<Bound<'py, PyAny>> {
@@ -432,10 +437,19 @@ fn item<'py>(d: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
     d.get_item(key)?.ok_or_else(|| PyValueError::new_err(format!("the dict has no `{key}`")))
 }
 
-fn finite_grids(values: &[f32], what: &str) -> PyResult<()> {
-    match values.iter().position(|v| !v.is_finite()) {
-        None => Ok(()),
-        Some(i) => Err(PyValueError::new_err(format!("{what}: value {i} is not a finite number"))),
+fn rgb_finite(p: &[f32; 3]) -> bool {
+    p.iter().all(|c| c.is_finite())
+}
+
+/// `grid` unchanged if every number in it is finite, as the command kind's readers demand.
+fn finite<T>(grid: Grid<T>, what: &str, is_finite: impl Fn(&T) -> bool) -> PyResult<Grid<T>> {
+    match grid.data.iter().position(|p| !is_finite(p)) {
+        None => Ok(grid),
+        Some(i) => Err(PyValueError::new_err(format!(
+            "{what}: the value at pixel (row {}, col {}) is not a finite number",
+            i / grid.width.max(1),
+            i % grid.width.max(1)
+        ))),
     }
 }
 
@@ -444,13 +458,13 @@ fn finite_grids(values: &[f32], what: &str) -> PyResult<()> {
 fn from_py(py: Python, ty: ValueType, obj: &Bound<PyAny>) -> PyResult<Value> {
     let value_err = |e: NodeError| PyValueError::new_err(e.message);
     Ok(match ty {
-        ValueType::Image => {
-            let g = rgb_grid(py, obj, "an image")?;
-            finite_grids(&g.data.iter().flatten().copied().collect::<Vec<_>>(), "the image")?;
-            Value::from(g)
+        ValueType::Image => Value::from(finite(rgb_grid(py, obj, "an image")?, "the image", rgb_finite)?),
+        ValueType::NormalMap => {
+            Value::NormalMap(NormalMap(finite(rgb_grid(py, obj, "a normal map")?, "the normal map", rgb_finite)?))
         }
-        ValueType::NormalMap => Value::NormalMap(NormalMap(rgb_grid(py, obj, "a normal map")?)),
-        ValueType::ScalarMap => Value::from(map_grid(py, obj, "a scalar map")?),
+        ValueType::ScalarMap => {
+            Value::from(finite(map_grid(py, obj, "a scalar map")?, "the scalar map", |v| v.is_finite())?)
+        }
         ValueType::Mask => {
             let (shape, data) = array::<bool>(py, obj, "bool")?;
             match shape[..] {

@@ -179,17 +179,6 @@ fn zip3(c: Vec<Vec<f32>>) -> Vec<[f32; 3]> {
     (0..c[0].len()).map(|i| [c[0][i], c[1][i], c[2][i]]).collect()
 }
 
-fn check_finite(path: &Path, width: usize, what: &str, values: &[f32], on: Option<&[bool]>) -> Result<(), NodeError> {
-    let bad = (0..values.len()).find(|&i| on.is_none_or(|m| m[i]) && !values[i].is_finite());
-    match bad {
-        None => Ok(()),
-        Some(i) => Err(NodeError::file(
-            path,
-            format!("{what} at pixel (row {}, col {}) is not a finite number", i / width, i % width),
-        )),
-    }
-}
-
 /// Read a value of type `ty` from `path` in its exchange format, checking what the engine's
 /// nodes rely on (sizes agree, numbers are finite on the object).
 pub fn read_value(ty: ValueType, path: &Path) -> Result<Value, NodeError> {
@@ -204,7 +193,7 @@ pub fn read_value(ty: ValueType, path: &Path) -> Result<Value, NodeError> {
             let (w, h) = (e.width, e.height);
             let c = take(&mut e, path, &["R", "G", "B"])?;
             let data = zip3(c);
-            check_finite(path, w, "a normal", &data.iter().map(|n| n[0] + n[1] + n[2]).collect::<Vec<_>>(), None)?;
+            imageio::check_finite(path, w, data.iter().map(|n| n.iter().all(|c| c.is_finite())))?;
             Value::NormalMap(NormalMap(Grid::from_vec(w, h, data)))
         }
         ValueType::Surface => Value::Surface(read_surface(path, exr()?)?),
