@@ -104,7 +104,7 @@ fn single_image_with_relight() -> String {
     let end = text.rfind("    ],").expect("the nodes list of graphs/single-image.ron");
     format!(
         "{}        (id: \"relit\", kind: \"render\",\n         inputs: (profile: \"scale.profile\", surface: \"depth.surface\", \
-         lights: \"light.lights\")),\n    ],\n    outputs: [\"relit.image\", \"downscale.image\", \"downscale.matte\"],\n)\n",
+         lights: \"light.lights\")),\n    ],\n    outputs: [\"relit.image\", \"downscale.image\", \"downscale.matte\", \"solve.diagnostics\"],\n)\n",
         &text[..end]
     )
 }
@@ -229,8 +229,20 @@ fn every_capture_gives_its_light_depth_and_a_profile_that_relights_the_photo() {
             v => panic!("{name}: {id}.image: {v:?}"),
         };
         let Some(bssrdf_api::Value::Mask(matte)) = run.value("downscale", "matte") else { panic!("downscale.matte") };
-        let (relit, photo) = (&image("relit"), &image("downscale"));
-        let relight_rms = rms_after_one_gain(relit, photo, matte);
+        // What the profile is asked to explain: the photo less the solve's uniform `ambient`.
+        let Some(bssrdf_api::Value::Record(diagnostics)) = run.value("solve", "diagnostics") else {
+            panic!("solve.diagnostics")
+        };
+        let ambient: [f64; 3] =
+            std::array::from_fn(|c| diagnostics.0["channels"][c]["ambient"].as_f64().unwrap_or(0.0));
+        let mut photo = image("downscale");
+        for v in photo.data.iter_mut() {
+            for c in 0..3 {
+                v[c] -= ambient[c] as f32;
+            }
+        }
+        let relit = &image("relit");
+        let relight_rms = rms_after_one_gain(relit, &photo, matte);
         let floor = model_floor(&session, case, &tmp.path().join("floor"));
 
         let depth = bssrdf_nodes::imageio::read_single_channel_exr(&out.join("depth.exr")).unwrap();
@@ -430,4 +442,84 @@ fn bad_photos_and_mattes_are_named_errors_of_the_graph() {
 
     let e = single_image_error(&tmp.path().join("missing.exr"), &matte, tmp.path());
     assert!(e.contains("missing.exr"), "{e}");
+}
+
+/// Every capture in `gt` and in the `groundtruth-shapes` folder beside it, sorted.
+fn captures(gt: &std::path::Path) -> Vec<PathBuf> {
+    let mut cases: Vec<PathBuf> = [gt.to_path_buf(), gt.join("../groundtruth-shapes")]
+        .iter()
+        .filter(|dir| dir.is_dir())
+        .flat_map(|dir| std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()))
+        .filter(|p| p.join("image.exr").is_file() && p.join("matte.png").is_file())
+        .collect();
+    cases.sort();
+    cases
+}
+
+/// The flat-tail test of issue 13 on a profile.json channel (distances in object widths):
+/// Rd at 0.9 above half of Rd at 0.5 while more than 10 % of the integral of 2 pi r Rd lies
+/// beyond 0.5.
+fn energy_carrying_flat_tail(channel: &serde_json::Value) -> bool {
+    let values =
+        |key: &str| -> Vec<f64> { channel[key].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect() };
+    let (r, rd) = (values("r"), values("rd"));
+    let at = |x: f64| {
+        let i = r.iter().position(|&v| v >= x).unwrap_or(r.len() - 1);
+        rd[i]
+    };
+    let (mut inner, mut outer) = (0.0, 0.0);
+    for i in 1..r.len() {
+        let piece = 0.5 * (r[i] * rd[i] + r[i - 1] * rd[i - 1]) * (r[i] - r[i - 1]);
+        if r[i] <= 0.5 {
+            inner += piece;
+        } else {
+            outer += piece;
+        }
+    }
+    at(0.9) > 0.5 * at(0.5) && outer > 0.1 * (inner + outer)
+}
+
+#[test]
+fn the_ambient_term_takes_up_light_that_would_be_a_flat_tail() {
+    let Some(gt) = shared_groundtruth() else { return };
+    let session = session();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut counts = [0usize; 2];
+    let mut channels = 0;
+    for case in captures(&gt) {
+        let name = case.file_name().unwrap().to_string_lossy().to_string();
+        for (with, count) in counts.iter_mut().enumerate() {
+            let out = tmp.path().join(format!("{name}-{with}"));
+            let sets = [
+                format!("image.path={}", case.join("image.exr").display()),
+                format!("matte.path={}", case.join("matte.png").display()),
+                format!("solve.ambient={}", with == 1),
+            ];
+            let config = RunConfig {
+                out_dir: Some(out.clone()),
+                cache_dir: Some(tmp.path().join("cache")),
+                ..Default::default()
+            };
+            session
+                .run(&session.request(repo().join("graphs/single-image.ron"), &sets, &[]), &config)
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            let profile = json(&out.join("profile.json"));
+            let tails: Vec<&str> = profile["channels"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|c| energy_carrying_flat_tail(c))
+                .map(|c| c["channel"].as_str().unwrap())
+                .collect();
+            eprintln!("{name}, ambient {}: flat tails in {tails:?}", with == 1);
+            *count += tails.len();
+            channels += usize::from(with == 1) * 3;
+        }
+    }
+    eprintln!(
+        "channels with a flat tail: {} without the ambient term, {} with it, of {channels}",
+        counts[0], counts[1]
+    );
+    // Measured: 12 of the 33 channels of the 11 shared captures without it, 6 with it.
+    assert!(2 * counts[1] <= counts[0], "the ambient term removed fewer than half the tails: {counts:?}");
 }

@@ -5,9 +5,14 @@
 //! "monotone", non-increasing) weights by the Lawson–Hanson active-set method. R comes from
 //! the normal equations by Cholesky when the columns are clearly independent, else from a
 //! Householder QR of [A | b].
+//!
+//! With `ambient`, a non-negative uniform radiance per channel is solved with the weights, as
+//! one more column of ones outside the monotone chain: uniform light in a photo (ambient
+//! light, and light the model does not carry round a curved object, which acts much the
+//! same) would otherwise be taken up by the profile's far bins as a flat tail.
 
 use bssrdf_api::node::Outputs;
-use bssrdf_api::{LinearSystem, Node, NodeError, ParamSpec, Params, PortSpec, RunContext};
+use bssrdf_api::{LinearSystem, Matrix, Node, NodeError, ParamSpec, Params, PortSpec, RunContext};
 use faer::prelude::*;
 use faer::Mat;
 use serde::Deserialize;
@@ -25,6 +30,7 @@ const METHODS: &[&str] = &["qr", "nnls", "monotone"];
 struct P {
     method: String,
     drop_tolerance: f64,
+    ambient: bool,
 }
 
 impl P {
@@ -33,6 +39,13 @@ impl P {
             return Err(NodeError::param(
                 "method",
                 format!("must be \"qr\", \"nnls\" or \"monotone\", got {:?}", self.method),
+            ));
+        }
+        if self.ambient && self.method == "qr" {
+            return Err(NodeError::param(
+                "ambient",
+                "needs method \"nnls\" or \"monotone\": the ambient term is non-negative, and the unconstrained \
+                 solve would trade it against the profile freely",
             ));
         }
         check_drop_tolerance(self.drop_tolerance)
@@ -152,7 +165,7 @@ fn solve_qr(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
     }
     let weights = unscale(problem, y.into_iter());
     let residual = problem.normal.relative_residual(&weights);
-    Ok(ChannelSolution { weights, iterations: 1, residual })
+    Ok(ChannelSolution { weights, iterations: 1, residual, ambient: None })
 }
 
 /// `min ||R s - q||` over the columns of R in `passive`; zero elsewhere.
@@ -245,15 +258,16 @@ fn solve_nnls(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
     let (y, iterations) = lawson_hanson(&reduced.r, &reduced.q, reduced.k)?;
     let weights = unscale(problem, y.into_iter());
     let residual = problem.normal.relative_residual(&weights);
-    Ok(ChannelSolution { weights, iterations, residual })
+    Ok(ChannelSolution { weights, iterations, residual, ambient: None })
 }
 
 /// Least squares over non-negative, non-increasing weights (in the order of the kept
-/// columns): with x_p = sum_{q >= p} u_q and u >= 0, A x = C u where column q of C is the sum
-/// of A's columns up to q, so the constrained problem is an NNLS in u. It is solved on the
+/// columns) for the first `chain` kept columns and non-negative ones for the rest: with
+/// x_p = sum_{p <= q < chain} u_q and u >= 0, A x = C u where column q of C is the sum of
+/// A's columns up to q, so the constrained problem is an NNLS in u. It is solved on the
 /// reduced problem: R D x = R_C u with D the column norms and column q of R_C the sum of
 /// R's columns up to q, each times its norm.
-fn solve_monotone(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
+fn solve_monotone(problem: &ChannelProblem, chain: usize) -> Result<ChannelSolution, String> {
     let reduced = Reduced::new(problem);
     let k = reduced.k;
     let norms: Vec<f64> = problem.columns.kept.iter().map(|&j| problem.columns.norms[j]).collect();
@@ -261,6 +275,9 @@ fn solve_monotone(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
     let mut cumulative = vec![0.0; k];
     let mut scale = Vec::with_capacity(k);
     for q in 0..k {
+        if q >= chain {
+            cumulative.iter_mut().for_each(|s| *s = 0.0);
+        }
         for (i, s) in cumulative.iter_mut().enumerate() {
             *s += reduced.r[i * k + q] * norms[q];
         }
@@ -278,12 +295,41 @@ fn solve_monotone(problem: &ChannelProblem) -> Result<ChannelSolution, String> {
     let (y, iterations) = lawson_hanson(&rc, &reduced.q, k)?;
     let mut weights = vec![0.0; k];
     let mut suffix = 0.0;
-    for p in (0..k).rev() {
+    for p in (0..chain).rev() {
         suffix += y[p] / scale[p];
         weights[p] = suffix;
     }
+    for p in chain..k {
+        weights[p] = y[p] / scale[p];
+    }
     let residual = problem.normal.relative_residual(&weights);
-    Ok(ChannelSolution { weights, iterations, residual })
+    Ok(ChannelSolution { weights, iterations, residual, ambient: None })
+}
+
+/// Solve with one more, non-negative unknown: a uniform radiance (a column of ones, kept
+/// whatever its norm and outside the monotone chain). The weights returned are the
+/// profile's; the ambient value is returned beside them.
+fn solve_with_ambient(
+    problem: &ChannelProblem,
+    solve: impl Fn(&ChannelProblem, usize) -> Result<ChannelSolution, String>,
+) -> Result<ChannelSolution, String> {
+    let (n, m) = (problem.a.rows, problem.a.cols);
+    let mut a = Matrix::zeros(n, m + 1);
+    for i in 0..n {
+        let row = a.row_mut(i);
+        row[..m].copy_from_slice(problem.a.row(i));
+        row[m] = 1.0;
+    }
+    let mut columns = problem.columns.clone();
+    columns.norms.push((n as f64).sqrt());
+    columns.kept.push(m);
+    let normal = normal::NormalEquations::form(&a, problem.b, &columns.kept);
+    let augmented = ChannelProblem { a: &a, b: problem.b, columns, normal };
+    let k = problem.columns.kept.len();
+    let mut solution = solve(&augmented, k)?;
+    let ambient = solution.weights.pop().filter(|v| v.is_finite()).ok_or("the ambient term is not finite")?;
+    solution.ambient = Some(ambient.max(0.0));
+    Ok(solution)
 }
 
 impl Node for DenseSolve {
@@ -302,11 +348,14 @@ impl Node for DenseSolve {
          least-squares sense, an NNLS in the differences of x). The diagnostics record reports the \
          relative residual of the normal equations (not zero for nnls when constraints are active), the \
          photo's (`image_residual`, ||A x - b|| / ||b||, a warning above 20 %) and the condition numbers of A^T A \
-         before and after Jacobi scaling."
+         before and after Jacobi scaling. With `ambient`, a non-negative uniform radiance per channel is solved \
+         with the weights and left out of the profile (reported as `ambient`, and `ambient_share` of the photo's \
+         mean radiance, a warning above 10 %)."
     }
 
     fn version(&self) -> u32 {
-        bssrdf_api::compose_version(2, &[crate::solve::normal::VERSION])
+        // 3: the `ambient` term.
+        bssrdf_api::compose_version(3, &[crate::solve::normal::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -331,6 +380,14 @@ impl Node for DenseSolve {
                 1e-9,
                 "Columns of A with a norm below this times the largest column norm are dropped (weight 0).",
             ),
+            ParamSpec::bool(
+                "ambient",
+                false,
+                "Also solve for a non-negative uniform radiance per channel (with \"nnls\" or \"monotone\"), left \
+                 out of the profile: ambient light, and light the model does not carry round the object, which a \
+                 profile could explain only with a flat far tail. Reported as `ambient` and `ambient_share` (of \
+                 the photo's mean); a share above 10 % is a warning.",
+            ),
         ]
     }
 
@@ -343,13 +400,24 @@ impl Node for DenseSolve {
         let p: P = ctx.params()?;
         p.validate()?;
         let system: &LinearSystem = ctx.input("system")?;
-        let header =
-            [("solver", json!("dense")), ("method", json!(p.method)), ("drop_tolerance", json!(p.drop_tolerance))];
+        let header = [
+            ("solver", json!("dense")),
+            ("method", json!(p.method)),
+            ("drop_tolerance", json!(p.drop_tolerance)),
+            ("ambient", json!(p.ambient)),
+        ];
         let method = p.method.clone();
-        normal::solve_system(ctx, system, p.drop_tolerance, header, |problem| match method.as_str() {
+        let chained = |problem: &ChannelProblem, chain: usize| match method.as_str() {
             "nnls" => solve_nnls(problem),
-            "monotone" => solve_monotone(problem),
+            "monotone" => solve_monotone(problem, chain),
             _ => solve_qr(problem),
+        };
+        normal::solve_system(ctx, system, p.drop_tolerance, header, |problem| {
+            if p.ambient {
+                solve_with_ambient(problem, chained)
+            } else {
+                chained(problem, problem.columns.kept.len())
+            }
         })
     }
 }
@@ -543,6 +611,44 @@ mod tests {
         let mut params = crate::solve::testing::params_for(&DenseSolve, &[]);
         params.values.insert("method".into(), string("svd"));
         assert!(DenseSolve.check_params(&params).unwrap_err().message.contains("`method`"));
+    }
+
+    #[test]
+    fn an_ambient_term_is_found_beside_the_profile_and_left_out_of_it() {
+        let a = random_matrix(200, 8, 7);
+        let truth = [4.0, 3.0, 3.0, 1.5, 0.5, 0.25, 0.0, 0.0];
+        let photo = mul(&a, &truth);
+        let solve = |b: &[f64], method: &str| {
+            let params = vec![("method", string(method)), ("ambient", ron::Value::Bool(true))];
+            let sys = Value::System(system(vec![(a.clone(), b.to_vec())]));
+            crate::testing::run_warned(&DenseSolve, &params, vec![("system", sys)]).unwrap()
+        };
+        let mean = photo.iter().sum::<f64>() / photo.len() as f64;
+        for method in ["monotone", "nnls"] {
+            // A uniform offset of a fifth of the mean: found, reported, warned of, and the
+            // profile is the truth's.
+            let lifted: Vec<f64> = photo.iter().map(|v| v + 0.2 * mean).collect();
+            let (out, warnings) = solve(&lifted, method);
+            for (x, t) in profile_weights(&out)[0].iter().zip(&truth) {
+                assert!((x - t).abs() < 1e-8, "{method}: {x} vs {t}");
+            }
+            let report = &diagnostics(&out)["channels"][0];
+            assert!((report["ambient"].as_f64().unwrap() - 0.2 * mean).abs() < 1e-8 * mean, "{report}");
+            assert!((report["ambient_share"].as_f64().unwrap() - 0.2 / 1.2).abs() < 1e-8, "{report}");
+            assert!(report["image_residual"].as_f64().unwrap() < 1e-9, "{report}");
+            assert!(
+                warnings.len() == 1 && warnings[0].contains("ambient") && warnings[0].contains("17 %"),
+                "{warnings:?}"
+            );
+            // No offset: no ambient, no warning.
+            let (out, warnings) = solve(&photo, method);
+            assert!(diagnostics(&out)["channels"][0]["ambient"].as_f64().unwrap() < 1e-9 * mean);
+            assert!(warnings.is_empty(), "{warnings:?}");
+        }
+        // The unconstrained solve cannot have one.
+        let params = vec![("method", string("qr")), ("ambient", ron::Value::Bool(true))];
+        let err = DenseSolve.check_params(&crate::solve::testing::params_for(&DenseSolve, &params)).unwrap_err();
+        assert!(err.to_string().contains("ambient"), "{err}");
     }
 
     #[test]

@@ -10,12 +10,19 @@
 /// bump it when a change here changes any result.
 // 2: the passive-set solves of nnls_gram use the shared Cholesky (rounding-level changes).
 // 3: the diagnostics report `image_residual`, and a large one is a warning.
-pub const VERSION: u32 = 3;
+// 4: an ambient term, where a solver has one, is reported and enters `image_residual`.
+pub const VERSION: u32 = 4;
 
 /// The share of the photo a profile may leave unexplained (`image_residual`, relative RMS)
 /// before the solver warns: with the true shape and light of a path-traced capture the
 /// model explains all but 5-17 %; more says the shape, the light or an assumption is off.
 pub(crate) const UNEXPLAINED_WARNING: f64 = 0.2;
+
+/// The share of the photo's mean radiance an ambient term may explain before the solver
+/// warns: on the path-traced captures, which have no ambient light, it takes up to 40 % of
+/// a strongly absorbing material's shadowed channels, light the half-space model does not
+/// carry round a curved object.
+pub(crate) const AMBIENT_WARNING: f64 = 0.1;
 
 use bssrdf_api::node::Outputs;
 use bssrdf_api::{
@@ -399,6 +406,9 @@ pub(crate) struct ChannelSolution {
     /// The solver's own measure of the relative residual of the normal equations (for an
     /// iterative solver, the one its stopping rule compared with the tolerance).
     pub residual: f64,
+    /// The uniform (ambient) radiance solved with the profile, for a solver that has one:
+    /// the model is then A x + ambient.
+    pub ambient: Option<f64>,
 }
 
 /// Validate `system`, solve each channel with `solve` (channels in parallel) and build the
@@ -442,9 +452,21 @@ where
                     problem.columns.kept[j]
                 )));
             }
-            let true_residual = problem.normal.relative_residual(&solution.weights);
+            // With an ambient term the profile explains b minus it.
+            let without_ambient: Vec<f64>;
+            let (b, normal) = match solution.ambient {
+                Some(ambient) => {
+                    without_ambient = problem.b.iter().map(|v| v - ambient).collect();
+                    (
+                        &without_ambient[..],
+                        Some(NormalEquations::form(problem.a, &without_ambient, &problem.columns.kept)),
+                    )
+                }
+                None => (problem.b, None),
+            };
+            let true_residual = normal.as_ref().unwrap_or(&problem.normal).relative_residual(&solution.weights);
             let weights = problem.columns.expand(&solution.weights);
-            let fit = image_residual(problem.a, problem.b, &weights);
+            let fit = image_residual(problem.a, b, &weights) * norm(b) / norm(problem.b).max(f64::MIN_POSITIVE);
             let cond = condition_number(problem.normal.k, &problem.normal.g);
             let cond_pre =
                 problem.normal.jacobi_scaled().map_or(f64::INFINITY, |s| condition_number(problem.normal.k, &s));
@@ -456,7 +478,7 @@ where
                 dropped = problem.columns.dropped.len(),
                 "solved channel"
             );
-            let report = json!({
+            let mut report = json!({
                 "channel": name,
                 "iterations": solution.iterations,
                 "residual": json_number(solution.residual),
@@ -467,6 +489,11 @@ where
                 "kept_columns": problem.columns.kept.len(),
                 "dropped_columns": problem.columns.dropped,
             });
+            if let Some(ambient) = solution.ambient {
+                let mean = problem.b.iter().sum::<f64>() / problem.b.len() as f64;
+                report["ambient"] = json_number(ambient);
+                report["ambient_share"] = json_number(if mean > 0.0 { ambient / mean } else { 0.0 });
+            }
             Ok((weights, report))
         })
         .collect();
@@ -484,6 +511,16 @@ where
                 report["channel"].as_str().unwrap_or("?"),
                 100.0 * unexplained,
                 100.0 * UNEXPLAINED_WARNING
+            ));
+        }
+        if let Some(share) = report["ambient_share"].as_f64().filter(|s| *s > AMBIENT_WARNING) {
+            ctx.warn(format!(
+                "channel {}: a uniform radiance (`ambient`) explains {:.0} % of the photo's mean (above {:.0} %): \
+                 ambient light in the scene, or light the model does not carry round the object; the profile \
+                 leaves it out, so renders of the profile lack it",
+                report["channel"].as_str().unwrap_or("?"),
+                100.0 * share,
+                100.0 * AMBIENT_WARNING
             ));
         }
         channels.push(ChannelProfile { raw: Some((system.basis, weights)), smooth: None, dipole: None });

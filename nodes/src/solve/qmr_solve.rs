@@ -213,14 +213,14 @@ fn solve_channel(problem: &ChannelProblem, p: &P) -> Result<ChannelSolution, Str
     }
     let max_iterations = if p.max_iterations == 0 { 20 * normal.k } else { p.max_iterations as usize };
     match qmr(normal, Some(&diagonal), p.tolerance, max_iterations) {
-        Ok(o) => Ok(ChannelSolution { weights: o.x, iterations: o.iterations, residual: o.residual }),
+        Ok(o) => Ok(ChannelSolution { weights: o.x, iterations: o.iterations, residual: o.residual, ambient: None }),
         Err(QmrFailure::Breakdown { quantity, value, iteration }) => {
             Err(format!("QMR broke down in iteration {iteration} ({quantity} = {value:e}); {ADVICE}"))
         }
         // Short of the tolerance but close enough that the profile cannot tell: kept, and the
         // node warns (from the diagnostics, where the residual is recorded).
         Err(QmrFailure::NotConverged { iterations, residual, x }) if residual <= p.accept_residual => {
-            Ok(ChannelSolution { weights: x, iterations, residual })
+            Ok(ChannelSolution { weights: x, iterations, residual, ambient: None })
         }
         Err(QmrFailure::NotConverged { iterations, residual, .. }) => Err(format!(
             "QMR did not converge in {iterations} iterations (relative residual {residual:.1e} > accept_residual \
