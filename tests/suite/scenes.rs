@@ -139,12 +139,9 @@ fn one_light_is_found_on_every_shape_light_and_material() {
     assert!(extra.is_empty(), "one light found as several: {extra:?}");
 }
 
-/// Not yet met, so not run by default (`cargo test --release -- --ignored two_lights`): on
-/// marble the key is found within 2-12 degrees and the fill within 6-34, on potato the fill
-/// is lost (one light) or 35-37 degrees off.
-#[test]
-#[ignore = "two lights on a translucent object are not yet told apart reliably"]
-fn two_lights_are_found_as_two_on_several_shapes() {
+/// Two lights of different strength from opposite sides (the fill at 0.6 of the key), on
+/// `shapes` in marble and potato: two lights found, each within 15 degrees, or the failures.
+fn two_light_failures(shapes: &[&str]) -> Vec<String> {
     let session = session();
     let tmp = tempfile::tempdir().unwrap();
     let graph = scene_graph(
@@ -165,7 +162,7 @@ fn two_lights_are_found_as_two_on_several_shapes() {
         ..Default::default()
     };
     let mut failures = Vec::new();
-    for (shape, params) in SHAPES.iter().filter(|(s, _)| ["sphere", "capsule", "egg"].contains(s)) {
+    for (shape, params) in SHAPES.iter().filter(|(s, _)| shapes.contains(s)) {
         for material in ["marble", "potato"] {
             let mut sets = shape_sets(params);
             sets.push(format!("material.material={material}"));
@@ -182,5 +179,25 @@ fn two_lights_are_found_as_two_on_several_shapes() {
             }
         }
     }
+    failures
+}
+
+/// Measured: key within 0.7-2.7 degrees, fill within 3.4-6.7 (before the rounded lobes, potato
+/// gave 13-19 and 35-37 degrees).
+#[test]
+fn two_lights_are_found_as_two_on_a_sphere_and_an_egg() {
+    let failures = two_light_failures(&["sphere", "egg"]);
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+}
+
+/// Not yet met, so not run by default (`cargo test --release -- --ignored two_lights`): on
+/// the capsule, whose inflation (an ellipsoid's) is furthest from its true shape, the two
+/// lights are read as one near the view axis, 29-32 degrees from the key (the two-light fit
+/// explains the shading only just under twice as well, the `min_gain` bar, and puts the fill
+/// 30 degrees too high).
+#[test]
+#[ignore = "two lights on an elongated object are not yet told apart reliably"]
+fn two_lights_are_found_as_two_on_a_capsule() {
+    let failures = two_light_failures(&["capsule"]);
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }

@@ -26,7 +26,7 @@ use serde::Deserialize;
 
 use super::detect::{
     bin_by_angle, choose_lights, contour_pixels, contour_variance, direction, dot, fit_directions, interior_samples,
-    shading_fit, InteriorFit, Signal, MAX_INTERIOR, MAX_WRAP,
+    shading_fit, InteriorFit, Signal, MAX_BLUR, MAX_INTERIOR, MAX_WRAP,
 };
 use super::downscale;
 
@@ -289,13 +289,22 @@ fn run_detection(image: &Image, matte: &Mask, s: &Settings, until: Until) -> Res
             let candidate = fit_directions(&interior, &contour_fit.thetas, s.max_zenith);
             let dirs: Vec<[f64; 3]> =
                 candidate.thetas.iter().zip(&candidate.phis).map(|(t, p)| direction(*t, *p)).collect();
-            let (x, plain) = shading_fit(&interior, &uniform, &dirs, candidate.wrap, Signal::Luminance);
+            let (x, plain) = shading_fit(&interior, &uniform, &dirs, candidate.softening, Signal::Luminance);
             let strongest = x[1..].iter().cloned().fold(0.0, f64::max);
             let strong_enough = x[1..].iter().all(|a| *a >= s.min_intensity * strongest && *a > 0.0);
             // Two lobes close together are one light whose shading the model fits imperfectly
             // (a translucent object's softened terminator), not two lights.
             let apart = (0..dirs.len())
                 .all(|a| (0..a).all(|b| dot(dirs[a], dirs[b]).clamp(-1.0, 1.0).acos() >= 2.0 * s.min_separation));
+            tracing::debug!(
+                lights = dirs.len(),
+                rss = plain,
+                strong_enough,
+                apart,
+                directions = ?dirs,
+                softening = ?candidate.softening,
+                "interior candidate"
+            );
             match &best {
                 None => best = Some((candidate, plain)),
                 Some((_, previous)) if strong_enough && apart && plain <= (1.0 - s.min_gain) * previous => {
@@ -327,17 +336,18 @@ fn run_detection(image: &Image, matte: &Mask, s: &Settings, until: Until) -> Res
     let (interior, interior_fit, _) = fit_interior(SWELLS[pick], MAX_INTERIOR)?;
     tracing::debug!(
         lights = interior_fit.thetas.len(),
-        wrap = interior_fit.wrap,
+        softening = ?interior_fit.softening,
         rss = interior_fit.rss,
         "interior fit"
     );
     let weights = &interior_fit.weights;
-    let wrap = interior_fit.wrap;
+    let softening = interior_fit.softening;
     let dirs: Vec<[f64; 3]> =
         interior_fit.thetas.iter().zip(&interior_fit.phis).map(|(t, p)| direction(*t, *p)).collect();
-    let per_channel: Vec<Vec<f64>> =
-        (0..3).map(|ch| shading_fit(&interior, weights, &dirs, wrap, Signal::Channel(ch)).0[1..].to_vec()).collect();
-    let lum_amps = shading_fit(&interior, weights, &dirs, wrap, Signal::Luminance).0[1..].to_vec();
+    let per_channel: Vec<Vec<f64>> = (0..3)
+        .map(|ch| shading_fit(&interior, weights, &dirs, softening, Signal::Channel(ch)).0[1..].to_vec())
+        .collect();
+    let lum_amps = shading_fit(&interior, weights, &dirs, softening, Signal::Luminance).0[1..].to_vec();
     let mut lights: Vec<Light> = dirs
         .iter()
         .enumerate()
@@ -381,10 +391,12 @@ fn run_detection(image: &Image, matte: &Mask, s: &Settings, until: Until) -> Res
             ));
         }
     }
-    if wrap >= MAX_WRAP - 1e-3 {
+    if softening.wrap >= MAX_WRAP - 1e-3 || softening.blur >= MAX_BLUR - 1e-3 {
         warnings.push(format!(
-            "the shading is softer than the model's widest wrap ({MAX_WRAP}) explains: strong ambient light or a very \
-             translucent object, so the light's zenith is uncertain"
+            "the shading is softer than the model's widest wrap ({MAX_WRAP}) and blur ({MAX_BLUR}) explain (fitted: \
+             wrap {:.2}, blur {:.2}): strong ambient light, a very translucent object, or a light the model could \
+             not place, so the light's zenith is uncertain",
+            softening.wrap, softening.blur
         ));
     }
     Ok(Found::Lights(Detection {
@@ -408,8 +420,9 @@ impl Node for DetectLights {
          luminance gives each light's azimuth and how many lights there are (one more is kept while it cuts \
          the residual of a fit of clamped, wrapped cosine lobes to the contour luminance by `min_gain`, is at \
          least `min_intensity` of the strongest and `min_separation` degrees from the others); then the \
-         direction of each light (zenith, and the azimuth refined) comes from a robust fit of wrapped Lambertian \
-         shading plus ambient to the interior's luminance, on the normals of the matte's smooth inflation (an \
+         direction of each light (zenith, and the azimuth refined) comes from a robust fit of Lambertian lobes, \
+         wrapped past the terminator and rounded there (the light scattering carries into the shadow), plus \
+         ambient to the interior's luminance, on the normals of the matte's smooth inflation (an \
          object as deep as it is narrow: the ellipsoid, or a flatter-topped swelling of it, a soap bar, where that \
          explains the shading better), which keeps an extra light only where the interior needs it too. Outputs unit directions towards the \
          lights (x right, y up, z towards the camera) and relative RGB intensities, the strongest light's \
@@ -423,8 +436,9 @@ impl Node for DetectLights {
          photograph."
     }
     fn version(&self) -> u32 {
+        // 7: the interior model's lobes are rounded at the terminator (`blur`) as well as wrapped.
         bssrdf_api::compose_version(
-            6,
+            7,
             &[crate::shape::inflation::VERSION, crate::shape::VERSION, crate::imageio::VERSION],
         )
     }

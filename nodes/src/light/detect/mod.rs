@@ -8,5 +8,6 @@ mod shading;
 
 pub(super) use contour::{bin_by_angle, choose_lights, contour_pixels, contour_variance};
 pub(super) use shading::{
-    direction, dot, fit_directions, interior_samples, shading_fit, InteriorFit, Signal, MAX_INTERIOR, MAX_WRAP,
+    direction, dot, fit_directions, interior_samples, shading_fit, InteriorFit, Signal, MAX_BLUR, MAX_INTERIOR,
+    MAX_WRAP,
 };

@@ -7,8 +7,12 @@
 //!    gives by default, or one of its flatter-topped swellings where that fits the shading
 //!    better: a box-like object's flat face, shaded evenly, would otherwise be read as a
 //!    light near the view axis), and a robust (Tukey-weighted) fit of
-//!    `Y = b + sum_k a_k max(0, n . l_k + e) / (1 + e)` over the interior, with a wrap `e`
-//!    for the light that subsurface scattering carries past the terminator. Each light's
+//!    `Y = b + sum_k a_k S(n . l_k)` over the interior. S is the clamped cosine softened two
+//!    ways by the light that subsurface scattering carries past the terminator: shifted by a
+//!    wrap `e`, c = (n . l + e) / (1 + e), and rounded there, max(0, c) averaged over a normal
+//!    spread of c of deviation `blur`, which leaves the cosine's contrast away from the
+//!    terminator as it is. The wrap alone flattens the whole lobe, and a fit of two lights
+//!    with it trades their heights for each other. Each light's
 //!    zenith starts from a scan, its azimuth from the contour, and a pattern search moves
 //!    both and the wrap: the contour sees only the silhouette, whose brightness also depends
 //!    on how thick the object is there (an elongated object lit from the side of its end
@@ -97,7 +101,7 @@ pub(in crate::light) fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-/// The interior's shading model for one signal: `value ~ b + sum_k a_k wrapped(n . l_k)`,
+/// The interior's shading model for one signal: `value ~ b + sum_k a_k softened(n . l_k)`,
 /// fitted with non-negative b and a_k; returns (b, a_1, ...) and the weighted rss.
 ///
 /// A clipped value only bounds the truth from below, so the model may exceed it: after the
@@ -108,7 +112,7 @@ pub(in crate::light) fn shading_fit(
     samples: &[InteriorSample],
     weights: &[f64],
     dirs: &[[f64; 3]],
-    wrap: f64,
+    softening: Softening,
     signal: Signal,
 ) -> (Vec<f64>, f64) {
     let fit = |weights: &[f64]| {
@@ -116,7 +120,7 @@ pub(in crate::light) fn shading_fit(
             let smp = &samples[s];
             f[0] = 1.0;
             for (k, d) in dirs.iter().enumerate() {
-                f[k + 1] = wrapped(dot(smp.normal, *d), wrap);
+                f[k + 1] = softened(dot(smp.normal, *d), softening);
             }
             (smp.read(signal).0, weights[s])
         })
@@ -130,7 +134,7 @@ pub(in crate::light) fn shading_fit(
         .iter()
         .zip(weights)
         .map(|(smp, &w)| match smp.read(signal) {
-            (value, true) if model(smp, dirs, wrap, x) >= value => 0.0,
+            (value, true) if model(smp, dirs, softening, x) >= value => 0.0,
             _ => w,
         })
         .collect();
@@ -138,28 +142,48 @@ pub(in crate::light) fn shading_fit(
 }
 
 /// The shading model's value at a sample, for coefficients (b, a_1, ...).
-fn model(smp: &InteriorSample, dirs: &[[f64; 3]], wrap: f64, x: &[f64]) -> f64 {
-    x[0] + dirs.iter().zip(&x[1..]).map(|(d, a)| a * wrapped(dot(smp.normal, *d), wrap)).sum::<f64>()
+fn model(smp: &InteriorSample, dirs: &[[f64; 3]], softening: Softening, x: &[f64]) -> f64 {
+    x[0] + dirs.iter().zip(&x[1..]).map(|(d, a)| a * softened(dot(smp.normal, *d), softening)).sum::<f64>()
 }
 
-/// The clamped cosine widened by `wrap`: subsurface light reaches past the terminator.
-fn wrapped(cos: f64, wrap: f64) -> f64 {
-    (cos + wrap).max(0.0) / (1.0 + wrap)
+/// How scattering softens a light's shading: `wrap` shifts the terminator past 90 degrees
+/// (light carried into the object's shadowed side), `blur` rounds the clamped cosine's corner
+/// there (the shading blurred over the surface) and leaves it unchanged far from it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(in crate::light) struct Softening {
+    pub(in crate::light) wrap: f64,
+    pub(in crate::light) blur: f64,
 }
+
+/// The clamped cosine widened by `wrap` and rounded by `blur`: the ramp max(0, c) averaged
+/// over a normal distribution of c of deviation `blur`, c = (cos + wrap) / (1 + wrap).
+fn softened(cos: f64, soft: Softening) -> f64 {
+    let c = (cos + soft.wrap) / (1.0 + soft.wrap);
+    if soft.blur < 1e-9 {
+        return c.max(0.0);
+    }
+    let t = c / soft.blur;
+    let density = (-0.5 * t * t).exp() / (2.0 * std::f64::consts::PI).sqrt();
+    let below = 0.5 * libm::erfc(-t / std::f64::consts::SQRT_2);
+    c * below + soft.blur * density
+}
+
+/// Largest blur of the interior model.
+pub(in crate::light) const MAX_BLUR: f64 = 0.5;
 
 /// Largest wrap of the interior model.
 pub(in crate::light) const MAX_WRAP: f64 = 1.0;
 
-/// The interior fit: directions, shared wrap, robust weights and the rss.
+/// The interior fit: directions, the shared softening, robust weights and the rss.
 pub(in crate::light) struct InteriorFit {
     pub(in crate::light) thetas: Vec<f64>,
     pub(in crate::light) phis: Vec<f64>,
-    pub(in crate::light) wrap: f64,
+    pub(in crate::light) softening: Softening,
     pub(in crate::light) weights: Vec<f64>,
     pub(in crate::light) rss: f64,
 }
 
-/// Each light's azimuth and zenith and the shared wrap, by pattern search inside a
+/// Each light's azimuth and zenith and the shared softening, by pattern search inside a
 /// Tukey-reweighted least squares, from the contour's azimuths and a scan of zeniths.
 /// The azimuths may move from the contour's: the contour sees only the silhouette, whose
 /// brightness also depends on how thick the object is there.
@@ -167,7 +191,7 @@ pub(in crate::light) fn fit_directions(samples: &[InteriorSample], thetas: &[f64
     let k = thetas.len();
     let rss_at = |p: &[f64], weights: &[f64]| {
         let dirs: Vec<[f64; 3]> = (0..k).map(|j| direction(p[2 * j], p[2 * j + 1])).collect();
-        shading_fit(samples, weights, &dirs, p[2 * k], Signal::Luminance).1
+        shading_fit(samples, weights, &dirs, Softening { wrap: p[2 * k], blur: p[2 * k + 1] }, Signal::Luminance).1
     };
     let mut weights = vec![1.0; samples.len()];
     // Start: the contour's azimuths, each zenith from a scan with the others at 45 degrees.
@@ -177,6 +201,7 @@ pub(in crate::light) fn fit_directions(samples: &[InteriorSample], thetas: &[f64
         params.push(45f64.to_radians().min(max_zenith));
     }
     params.push(0.2);
+    params.push(0.0);
     for j in 0..k {
         let mut best = (params[2 * j + 1], f64::INFINITY);
         let mut phi = 0.0;
@@ -196,18 +221,20 @@ pub(in crate::light) fn fit_directions(samples: &[InteriorSample], thetas: &[f64
             p[2 * j + 1] = p[2 * j + 1].clamp(0.0, max_zenith);
         }
         p[2 * k] = p[2 * k].clamp(0.0, MAX_WRAP);
+        p[2 * k + 1] = p[2 * k + 1].clamp(0.0, MAX_BLUR);
     };
     let mut rss = rss_at(&params, &weights);
     for round in 0..3 {
         let mut steps: Vec<f64> = (0..2 * k).map(|_| 6f64.to_radians()).collect();
         steps.push(0.1);
+        steps.push(0.05);
         if round > 0 {
             steps.iter_mut().for_each(|s| *s /= 4.0);
         }
         rss = rss_at(&params, &weights);
         for _ in 0..2000 {
             let mut improved = false;
-            for i in 0..=2 * k {
+            for i in 0..2 * k + 2 {
                 for sign in [1.0, -1.0] {
                     let mut trial = params.clone();
                     trial[i] += sign * steps[i];
@@ -233,10 +260,10 @@ pub(in crate::light) fn fit_directions(samples: &[InteriorSample], thetas: &[f64
         }
         // Tukey's biweight on the residuals: highlights and fireflies stop pulling the fit.
         let dirs: Vec<[f64; 3]> = (0..k).map(|j| direction(params[2 * j], params[2 * j + 1])).collect();
-        let wrap = params[2 * k];
-        let (x, _) = shading_fit(samples, &weights, &dirs, wrap, Signal::Luminance);
+        let softening = Softening { wrap: params[2 * k], blur: params[2 * k + 1] };
+        let (x, _) = shading_fit(samples, &weights, &dirs, softening, Signal::Luminance);
         let residuals: Vec<f64> =
-            samples.iter().map(|s| s.residual(Signal::Luminance, model(s, &dirs, wrap, &x))).collect();
+            samples.iter().map(|s| s.residual(Signal::Luminance, model(s, &dirs, softening, &x))).collect();
         let mut abs: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
         abs.sort_by(f64::total_cmp);
         let sigma = 1.4826 * abs[abs.len() / 2];
@@ -249,7 +276,7 @@ pub(in crate::light) fn fit_directions(samples: &[InteriorSample], thetas: &[f64
     InteriorFit {
         thetas: (0..k).map(|j| params[2 * j].rem_euclid(std::f64::consts::TAU)).collect(),
         phis: (0..k).map(|j| params[2 * j + 1]).collect(),
-        wrap: params[2 * k],
+        softening: Softening { wrap: params[2 * k], blur: params[2 * k + 1] },
         weights,
         rss,
     }
