@@ -220,6 +220,38 @@ fn export_dipoles(profile: &Profile, eta_input: Option<f64>) -> Result<[DipolePa
 }
 
 /// The profile as exported: the `eta` input, when given, applies to the dipoles it holds.
+/// How many object widths a channel's diffuse mean free path may reach before the export
+/// warns: beyond it light would even out over the whole object, which no photo of a
+/// translucent object with a visible shading gradient shows.
+pub(crate) const SPREAD_WARNING: f64 = 10.0;
+
+/// The object's width in mm: the `object_width_mm` input, or else the support of the raw
+/// basis (the object's width unless the assembly was given another radius).
+fn object_width(width_mm: Option<f64>, profile: &Profile) -> Option<f64> {
+    width_mm.or_else(|| {
+        profile.channels.iter().find_map(|c| c.raw.as_ref().map(|(basis, _)| basis.radius)).filter(|r| *r > 0.0)
+    })
+}
+
+/// A warning for every channel whose exported radius exceeds [`SPREAD_WARNING`] object widths.
+fn spread_warnings(material: &Material, width_mm: Option<f64>, csv: &str) -> Vec<String> {
+    let Some(width) = width_mm else { return Vec::new() };
+    (0..3)
+        .filter(|&c| material.radius_mm[c] > SPREAD_WARNING * width)
+        .map(|c| {
+            format!(
+                "channel {}: the exported diffuse mean free path 1/sigma_tr (Blender's Subsurface Radius) is {:.3e} mm, \
+                 {:.0} times the object's width ({width:.1} mm): a renderer would spread the light evenly through \
+                 the whole object. The dipole's coefficients are doubtful (see dipole_fit's warnings); the \
+                 tabulated profile ({csv}) is the estimate's own curve where one is given",
+                channel_name(c),
+                material.radius_mm[c],
+                material.radius_mm[c] / width
+            )
+        })
+        .collect()
+}
+
 fn exported_profile(profile: &Profile, dipoles: &[DipoleParams; 3]) -> Profile {
     let channels = profile
         .channels
@@ -303,7 +335,8 @@ impl Node for ExportMaterial {
     }
 
     fn version(&self) -> u32 {
-        bssrdf_api::compose_version(3, &[crate::optics::VERSION, crate::pairs::VERSION])
+        // 4: a radius beyond SPREAD_WARNING object widths is a warning.
+        bssrdf_api::compose_version(4, &[crate::optics::VERSION, crate::pairs::VERSION])
     }
 
     fn inputs(&self) -> Vec<PortSpec> {
@@ -381,8 +414,11 @@ impl Node for ExportMaterial {
             Some(w) => return Err(NodeError::input("object_width_mm", format!("must be > 0 mm, got {}", w.0))),
             None => None,
         };
-        let note = size_note(width_mm);
         let names = file_names(&settings);
+        for warning in spread_warnings(&material, object_width(width_mm, profile), &names[4]) {
+            ctx.warn(warning);
+        }
+        let note = size_note(width_mm);
         let xml = mitsuba_xml(&settings, &material);
         let xml = match &note {
             // Inside the document: nothing may precede the XML declaration.
@@ -618,6 +654,29 @@ mod tests {
         assert_eq!(r["files"], json!(names));
         assert_eq!(r["csv_rd_source"], json!(["dipole", "dipole", "dipole"]));
         assert_eq!(r["material"], "skimmilk");
+    }
+
+    #[test]
+    fn a_radius_of_many_object_widths_is_a_warning_naming_the_channel() {
+        let warnings = |profile: Profile, width_mm: f64| {
+            let inputs =
+                vec![("profile", Value::Profile(profile)), ("object_width_mm", Value::Scalar(Scalar(width_mm)))];
+            crate::testing::run_warned(&ExportMaterial, &[], inputs).unwrap().1
+        };
+        // Skim milk's radii are 3.5-18.4 mm: nothing to say for an object 20 mm wide, a warning
+        // for red and green on one 1 mm wide.
+        assert!(warnings(dipole_profile("skimmilk", 1.3), 20.0).is_empty());
+        let narrow = warnings(dipole_profile("skimmilk", 1.3), 1.0);
+        assert_eq!(narrow.len(), 2, "{narrow:?}");
+        assert!(narrow[0].contains("channel 0 (R)") && narrow[0].contains("18 times"), "{}", narrow[0]);
+        // An albedo on the fit's upper bound: a radius of metres.
+        let mut profile = dipole_profile("skimmilk", 1.3);
+        profile.channels[2].dipole.as_mut().unwrap().sigma_a = 1e-9;
+        let pinned = warnings(profile, 20.0);
+        assert!(
+            pinned.len() == 1 && pinned[0].contains("channel 2 (B)") && pinned[0].contains("material.csv"),
+            "{pinned:?}"
+        );
     }
 
     #[test]
