@@ -312,14 +312,7 @@ fn hdr_and_an_8_bit_png_of_it_give_the_same_light() {
             let out = tmp.path().join(format!("{name}-from-{}", image.extension().unwrap().to_string_lossy()));
             let sets =
                 [format!("image.path={}", image.display()), format!("matte.path={}", case.join("matte.png").display())];
-            let config = RunConfig {
-                out_dir: Some(out.clone()),
-                cache_dir: Some(tmp.path().join("cache")),
-                ..Default::default()
-            };
-            session
-                .run(&session.request(repo().join("graphs/single-image.ron"), &sets, &[]), &config)
-                .unwrap_or_else(|e| panic!("{name} {}: {e}", image.display()));
+            run_single_image(&session, &sets, &out, &tmp.path().join("cache"));
             directions.push(detected_direction(&out));
         }
         let angle = angle_deg(directions[0], directions[1]);
@@ -444,6 +437,20 @@ fn bad_photos_and_mattes_are_named_errors_of_the_graph() {
     assert!(e.contains("missing.exr"), "{e}");
 }
 
+/// Run `graphs/single-image.ron` with `sets`, writing into `out` and caching in `cache`.
+fn run_single_image(
+    session: &bssrdf::session::Session,
+    sets: &[String],
+    out: &std::path::Path,
+    cache: &std::path::Path,
+) -> bssrdf::execute::RunOutput {
+    let config =
+        RunConfig { out_dir: Some(out.to_path_buf()), cache_dir: Some(cache.to_path_buf()), ..Default::default() };
+    session
+        .run(&session.request(repo().join("graphs/single-image.ron"), sets, &[]), &config)
+        .unwrap_or_else(|e| panic!("{sets:?}: {e}"))
+}
+
 /// Every capture in `gt` and in the `groundtruth-shapes` folder beside it, sorted.
 fn captures(gt: &std::path::Path) -> Vec<PathBuf> {
     let mut cases: Vec<PathBuf> = [gt.to_path_buf(), gt.join("../groundtruth-shapes")]
@@ -495,14 +502,7 @@ fn the_ambient_term_takes_up_light_that_would_be_a_flat_tail() {
                 format!("matte.path={}", case.join("matte.png").display()),
                 format!("solve.ambient={}", with == 1),
             ];
-            let config = RunConfig {
-                out_dir: Some(out.clone()),
-                cache_dir: Some(tmp.path().join("cache")),
-                ..Default::default()
-            };
-            session
-                .run(&session.request(repo().join("graphs/single-image.ron"), &sets, &[]), &config)
-                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            run_single_image(&session, &sets, &out, &tmp.path().join("cache"));
             let profile = json(&out.join("profile.json"));
             let tails: Vec<&str> = profile["channels"]
                 .as_array()
