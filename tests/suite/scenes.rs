@@ -132,10 +132,9 @@ fn one_light_is_found_on_every_shape_light_and_material() {
         worst.0
     );
     assert!(mean <= 5.0, "mean light error {mean:.2} degrees > 5");
-    // The goal is 15 degrees everywhere; the rounded bar, flatter than it is narrow, reaches
-    // 17 under a top light (its inflation is the prolate one, too deep, so its normals too
-    // steep), inside the paper's 20.
-    assert!(worst.1 <= 20.0, "{}: {:.1} degrees > 20", worst.0, worst.1);
+    // Issue 13's bar for every capture. Measured worst: 13.7 degrees, the ketchup soap bar under
+    // the key light (its red, the most translucent channel, pulls the light towards the view axis).
+    assert!(worst.1 <= 15.0, "{}: {:.1} degrees > 15", worst.0, worst.1);
     assert!(extra.is_empty(), "one light found as several: {extra:?}");
 }
 
