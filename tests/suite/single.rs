@@ -200,13 +200,7 @@ fn every_capture_gives_its_light_depth_and_a_profile_that_relights_the_photo() {
     if !shapes.is_dir() {
         eprintln!("note: {} is absent; only the spheres are checked", shapes.display());
     }
-    let mut cases: Vec<PathBuf> = [gt.clone(), shapes]
-        .iter()
-        .filter(|dir| dir.is_dir())
-        .flat_map(|dir| std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()))
-        .filter(|p| p.join("image.exr").is_file() && p.join("matte.png").is_file())
-        .collect();
-    cases.sort();
+    let cases = captures(&gt);
     assert!(!cases.is_empty(), "no capture in {}", gt.display());
     let mut failures = Vec::new();
     for case in &cases {
