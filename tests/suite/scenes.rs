@@ -190,7 +190,7 @@ fn two_lights_are_found_as_two_on_a_sphere_and_an_egg() {
 }
 
 /// Not yet met, so not run by default (`cargo test --release -- --ignored two_lights`): on
-/// the capsule, whose inflation (an ellipsoid's) is furthest from its true shape, the two
+/// the capsule, whose cylinder shades the same wherever along its axis a light sits, the two
 /// lights are read as one near the view axis, 29-32 degrees from the key (the two-light fit
 /// explains the shading only just under twice as well, the `min_gain` bar, and puts the fill
 /// 30 degrees too high).
