@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use bssrdf::session::RunConfig;
 
 use super::controlled::{session, shared_groundtruth};
-use super::single::{json, repo, rms_after_one_gain};
+use super::single::{captures, json, repo, rms_after_one_gain};
 
 /// New objects and lights the estimates are relit on: none is a capture's own.
 const TARGETS: [(&str, [&str; 6]); 3] = [
@@ -78,15 +78,11 @@ fn median(mut v: Vec<f64>) -> f64 {
 #[test]
 fn the_single_image_estimate_relit_on_new_objects_is_close_to_the_controlled_one() {
     let Some(gt) = shared_groundtruth() else { return };
-    let shapes = gt.join("../groundtruth-shapes");
     // The path-traced captures only: the dipole-* ones are the model's own images.
-    let mut cases: Vec<PathBuf> = [gt.clone(), shapes]
-        .iter()
-        .filter(|dir| dir.is_dir())
-        .flat_map(|dir| std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()))
+    let cases: Vec<PathBuf> = captures(&gt)
+        .into_iter()
         .filter(|p| p.join("case.json").is_file() && !p.file_name().unwrap().to_string_lossy().starts_with("dipole-"))
         .collect();
-    cases.sort();
     assert!(!cases.is_empty(), "no capture in {}", gt.display());
     let tmp = tempfile::tempdir().unwrap();
     let cache = tmp.path().join("cache");

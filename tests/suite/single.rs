@@ -446,7 +446,7 @@ fn run_single_image(
 }
 
 /// Every capture in `gt` and in the `groundtruth-shapes` folder beside it, sorted.
-fn captures(gt: &std::path::Path) -> Vec<PathBuf> {
+pub(super) fn captures(gt: &std::path::Path) -> Vec<PathBuf> {
     let mut cases: Vec<PathBuf> = [gt.to_path_buf(), gt.join("../groundtruth-shapes")]
         .iter()
         .filter(|dir| dir.is_dir())
@@ -455,29 +455,6 @@ fn captures(gt: &std::path::Path) -> Vec<PathBuf> {
         .collect();
     cases.sort();
     cases
-}
-
-/// The flat-tail test of issue 13 on a profile.json channel (distances in object widths):
-/// Rd at 0.9 above half of Rd at 0.5 while more than 10 % of the integral of 2 pi r Rd lies
-/// beyond 0.5.
-fn energy_carrying_flat_tail(channel: &serde_json::Value) -> bool {
-    let values =
-        |key: &str| -> Vec<f64> { channel[key].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect() };
-    let (r, rd) = (values("r"), values("rd"));
-    let at = |x: f64| {
-        let i = r.iter().position(|&v| v >= x).unwrap_or(r.len() - 1);
-        rd[i]
-    };
-    let (mut inner, mut outer) = (0.0, 0.0);
-    for i in 1..r.len() {
-        let piece = 0.5 * (r[i] * rd[i] + r[i - 1] * rd[i - 1]) * (r[i] - r[i - 1]);
-        if r[i] <= 0.5 {
-            inner += piece;
-        } else {
-            outer += piece;
-        }
-    }
-    at(0.9) > 0.5 * at(0.5) && outer > 0.1 * (inner + outer)
 }
 
 #[test]
@@ -497,13 +474,12 @@ fn the_ambient_term_takes_up_light_that_would_be_a_flat_tail() {
                 format!("solve.ambient={}", with == 1),
             ];
             run_single_image(&session, &sets, &out, &tmp.path().join("cache"));
-            let profile = json(&out.join("profile.json"));
-            let tails: Vec<&str> = profile["channels"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .filter(|c| energy_carrying_flat_tail(c))
-                .map(|c| c["channel"].as_str().unwrap())
+            let file = out.join("profile.json");
+            let text = std::fs::read_to_string(&file).unwrap();
+            let profile = bssrdf_nodes::external::formats::profile_from_json(&file, &text).unwrap();
+            // Issue 13's test, the one `smooth` warns with.
+            let tails: Vec<usize> = (0..profile.channels.len())
+                .filter(|&c| bssrdf_nodes::fit::flat_tail(&profile.channels[c]).is_some())
                 .collect();
             eprintln!("{name}, ambient {}: flat tails in {tails:?}", with == 1);
             *count += tails.len();

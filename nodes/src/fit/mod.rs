@@ -16,6 +16,8 @@ use bssrdf_api::Registry;
 
 mod anneal;
 pub mod anneal_hermite;
+/// The flat-tail check `anneal_hermite` warns with, for callers that judge profiles too.
+pub use anneal::{flat_tail, FlatTail};
 mod dipole;
 pub mod dipole_fit;
 pub mod profile_error;

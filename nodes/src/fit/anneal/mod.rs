@@ -11,4 +11,4 @@ mod tail;
 pub(super) use hermite::knot_positions;
 pub(super) use moves::{anneal, State};
 pub(super) use objective::{Problem, Quadratic};
-pub(super) use tail::flat_tail;
+pub use tail::{flat_tail, FlatTail};

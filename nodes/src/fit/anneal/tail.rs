@@ -2,7 +2,7 @@
 //! off, which a diffusion profile does not have.
 
 /// A far tail that carries light without falling off.
-pub(in crate::fit) struct FlatTail {
+pub struct FlatTail {
     /// Share of the integral of 2 pi r Rd beyond half the support.
     pub far_fraction: f64,
     /// Rd(0.9 R) / Rd(0.5 R).
@@ -12,7 +12,7 @@ pub(in crate::fit) struct FlatTail {
 /// The channel's tail when it is flat and carries light: Rd(0.9 R) above half of
 /// Rd(0.5 R) while more than a tenth of the integral of 2 pi r Rd lies beyond 0.5 R, R the
 /// profile's support.
-pub(in crate::fit) fn flat_tail(ch: &bssrdf_api::ChannelProfile) -> Option<FlatTail> {
+pub fn flat_tail(ch: &bssrdf_api::ChannelProfile) -> Option<FlatTail> {
     let support = ch.support();
     if !(support.is_finite() && support > 0.0) {
         return None;
