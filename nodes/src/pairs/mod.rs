@@ -42,6 +42,7 @@ use bssrdf_api::{Grid, Irradiance, NodeError, Surface};
 
 mod binner;
 mod moments;
+pub(crate) mod pyramid;
 mod simd;
 mod table;
 mod weight_basis;

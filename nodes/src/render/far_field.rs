@@ -3,7 +3,7 @@
 //! so a change here that changes an image bumps [`super::render::VERSION`].
 //!
 //! - Sources are grouped into square tiles of 4, 16, 64, ... pixels (a pyramid of 4 x 4
-//!   children, [`Pyramid`]), each summarised per side (front points, back points) by its
+//!   children, [`Pyramid`], in [`crate::pairs::pyramid`]), each summarised per side (front points, back points) by its
 //!   total weight K per channel, its weight-centred position c, the second moments M of
 //!   its points about c and its radius (largest distance of a weighted point from c).
 //! - Receivers go in blocks of 4 x 4 pixels. For a block, the pyramid is walked from the
@@ -28,9 +28,10 @@
 //!
 //! [`Accuracy::Fast`]: super::render::Accuracy::Fast
 
-use bssrdf_api::{Grid, Profile};
+use bssrdf_api::Profile;
 use rayon::prelude::*;
 
+use crate::pairs::pyramid::{Opening, Pyramid, TileSide};
 use crate::pairs::{dispatch, pair_u, Binner, Kernel, ProfileTable, Receivers, Sources, LANES};
 
 /// When a tile may stand for its points, for smooth profiles and for profiles with jumps.
@@ -46,20 +47,6 @@ use crate::pairs::{dispatch, pair_u, Binner, Kernel, ProfileTable, Receivers, So
 /// than as one far summary).
 pub(crate) const OPEN_SMOOTH: Opening = Opening { theta: 0.4, min_level: 1 };
 pub(crate) const OPEN_JUMPS: Opening = Opening { theta: 0.4, min_level: 2 };
-
-/// When a tile may stand for its points: from level `min_level` up (level l tiles are 4^l
-/// pixels wide), when its radius is at most `theta` times its distance from the receivers.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub(crate) struct Opening {
-    pub theta: f64,
-    pub min_level: usize,
-}
-
-/// Children per side of a tile: level l tiles are 4^l pixels wide.
-const FANOUT: usize = 4;
-
-/// Receivers share one interaction list per square of `RECEIVER_BLOCK` pixels.
-const RECEIVER_BLOCK: usize = 4;
 
 /// The opening [`Accuracy::Fast`] uses: [`OPEN_JUMPS`] if any channel is rendered from a raw
 /// piecewise-constant expansion (the representation [`ChannelProfile::eval`] picks: a
@@ -80,167 +67,16 @@ pub(super) fn fast_opening(profile: &Profile) -> Opening {
     }
 }
 
-/// One side (front or back points) of one tile: its weight, where it sits and how it
-/// spreads.
-#[derive(Clone, Copy, Debug, Default)]
-struct TileSide {
-    /// Weight-centred position, pixel units.
-    c: [f64; 3],
-    /// Largest distance from `c` of a point of the tile that carries weight (an upper bound
-    /// above level 1).
-    rad: f64,
-    /// Sum of K_j per channel.
-    k: [f64; 4],
-    /// Sum over channels of |K_j|: the weight of the centroid and of the moments; zero means
-    /// there is nothing to add.
-    w: f64,
-    /// Second moments about `c` per unit weight: xx, yy, zz, xy, xz, yz.
-    m: [f64; 6],
-}
-
-/// Tiles of 4 x 4 children, level by level up to one tile, per side; level 0 holds the
-/// pixels themselves. The pixels of each level-1 tile are also laid out as one chunk of
-/// [`LANES`] points (zero weight where the tile has no object pixel), so that the near field
-/// is a list of chunks, read in place.
-struct Pyramid {
-    /// Per level: grid columns, then the front and back tiles row-major.
-    levels: Vec<(usize, [Vec<TileSide>; 2])>,
-    /// Grid sizes per level (columns, rows).
-    sizes: Vec<(usize, usize)>,
-    /// Chunk `side * n1 + t` holds the points of level-1 tile t of `side` (n1 tiles a side).
-    chunks: Points,
-}
-
-const _: () = assert!(FANOUT * FANOUT == LANES, "a level-1 tile must fill one chunk");
-
-impl Pyramid {
-    fn new(src: &Sources, width: usize, height: usize) -> Pyramid {
-        let mut base = [vec![TileSide::default(); width * height], vec![TileSide::default(); width * height]];
-        for j in 0..src.len {
-            let p = src.pixel[j] as usize;
-            let (x, y) = (src.x[j] as f64, src.y[j] as f64);
-            for (side, z, k) in [(0, src.zf[j], src.kf[j]), (1, src.zb[j], src.kb[j])] {
-                let w = k[0].abs() + k[1].abs() + k[2].abs();
-                base[side][p] = TileSide { c: [x, y, z as f64], rad: 0.0, k, w, m: [0.0; 6] };
-            }
-        }
-        let mut levels = vec![(width, base)];
-        let mut sizes = vec![(width, height)];
-        while levels.len() < 2 || sizes.last().is_some_and(|&(w, h)| w > 1 || h > 1) {
-            let (cw, ch) = *sizes.last().expect("sizes are never empty");
-            let children = &levels.last().expect("levels are never empty").1;
-            let (w, h) = (cw.div_ceil(FANOUT), ch.div_ceil(FANOUT));
-            let tiles = std::array::from_fn(|side| {
-                (0..w * h)
-                    .map(|t| {
-                        let kids = || child_indices(t % w, t / w, cw, ch).map(|i| &children[side][i]);
-                        merge(kids)
-                    })
-                    .collect()
-            });
-            levels.push((w, tiles));
-            sizes.push((w, h));
-        }
-        let (w1, h1) = sizes[1];
-        let mut chunks = Points::default();
-        for side in 0..2 {
-            for t in 0..w1 * h1 {
-                let pixels = &levels[0].1[side];
-                let kids = || child_indices(t % w1, t / w1, width, height).map(|i| &pixels[i]);
-                // Empty slots repeat a real position (distances stay inside the table) with
-                // zero weight.
-                let filler = kids().find(|px| px.w > 0.0).map_or([0.0; 3], |px| px.c);
-                let mut filled = 0;
-                for px in kids() {
-                    if px.w > 0.0 {
-                        chunks.push(px.c, px.k);
-                    } else {
-                        chunks.push(filler, [0.0; 4]);
-                    }
-                    filled += 1;
-                }
-                for _ in filled..LANES {
-                    chunks.push(filler, [0.0; 4]);
-                }
-            }
-        }
-        Pyramid { levels, sizes, chunks }
-    }
-
-    /// Append to `near` and `far` what a receiver inside the box [lo, hi] sees of tile `t`
-    /// of `level` >= 1: the tile's summary if it is far enough, else its children's, down to
-    /// level-1 tiles, whose points are exact (a chunk index in `near`).
-    #[allow(clippy::too_many_arguments)]
-    fn gather(
-        &self,
-        level: usize,
-        side: usize,
-        t: usize,
-        lo: [f64; 3],
-        hi: [f64; 3],
-        open: Opening,
-        near: &mut Vec<u32>,
-        far: &mut FarPoints,
-    ) {
-        let (w, tiles) = &self.levels[level];
-        let tile = &tiles[side][t];
-        if tile.w == 0.0 {
-            return;
-        }
-        if tile.rad > 0.0 && level >= open.min_level && tile.rad <= open.theta * box_distance(tile.c, lo, hi) {
-            far.push(tile);
-            return;
-        }
-        if level == 1 {
-            let (w1, h1) = self.sizes[1];
-            near.push((side * w1 * h1 + t) as u32);
-            return;
-        }
-        let (cw, ch) = self.sizes[level - 1];
-        for i in child_indices(t % w, t / w, cw, ch) {
-            self.gather(level - 1, side, i, lo, hi, open, near, far);
+/// The pixels of every level-1 tile of the pyramid as one chunk of [`LANES`] points
+/// ([`Pyramid::chunk_points`]), so that the near field is a list of chunks, read in place.
+fn near_chunks(pyramid: &Pyramid) -> Points {
+    let mut points = Points::default();
+    for chunk in 0..2 * pyramid.level1_tiles() {
+        for (c, k) in pyramid.chunk_points(chunk) {
+            points.push(c, k);
         }
     }
-}
-
-/// The summary of a tile from its children's (parallel-axis rule for the moments).
-fn merge<'a, I: Iterator<Item = &'a TileSide>>(kids: impl Fn() -> I) -> TileSide {
-    let mut s = TileSide::default();
-    let mut first = [0f64; 3];
-    for kid in kids() {
-        s.w += kid.w;
-        for e in 0..4 {
-            s.k[e] += kid.k[e];
-        }
-        for (f, c) in first.iter_mut().zip(kid.c) {
-            *f += kid.w * c;
-        }
-    }
-    if s.w == 0.0 {
-        return s;
-    }
-    s.c = first.map(|v| v / s.w);
-    for kid in kids().filter(|k| k.w > 0.0) {
-        let d = [kid.c[0] - s.c[0], kid.c[1] - s.c[1], kid.c[2] - s.c[2]];
-        s.rad = s.rad.max((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() + kid.rad);
-        let outer = [d[0] * d[0], d[1] * d[1], d[2] * d[2], d[0] * d[1], d[0] * d[2], d[1] * d[2]];
-        for ((m, km), o) in s.m.iter_mut().zip(kid.m).zip(outer) {
-            *m += kid.w * (km + o);
-        }
-    }
-    s.m = s.m.map(|v| v / s.w);
-    s
-}
-
-/// Row-major indices of the children of tile (col, row) in a child grid of cw x ch.
-fn child_indices(col: usize, row: usize, cw: usize, ch: usize) -> impl Iterator<Item = usize> {
-    let rows = (row * FANOUT)..((row + 1) * FANOUT).min(ch);
-    rows.flat_map(move |r| ((col * FANOUT)..((col + 1) * FANOUT).min(cw)).map(move |c| r * cw + c))
-}
-
-/// Distance from `p` to the box [lo, hi] (zero inside).
-fn box_distance(p: [f64; 3], lo: [f64; 3], hi: [f64; 3]) -> f64 {
-    (0..3).map(|d| (lo[d] - p[d]).max(p[d] - hi[d]).max(0.0).powi(2)).sum::<f64>().sqrt()
+    points
 }
 
 /// Exact point sources of the near field (front and back alike), SoA, in chunks of
@@ -593,9 +429,9 @@ impl Kernel for FarJob<'_> {
     }
 }
 
-/// L_i of Eq. 3 with the far field summarised: receivers in blocks of [`RECEIVER_BLOCK`]^2
+/// L_i of Eq. 3 with the far field summarised: receivers in blocks of [`RECEIVER_BLOCK`](crate::pairs::pyramid::RECEIVER_BLOCK)^2
 /// pixels, each block with one list of exact pixels and one of tile summaries. `rec` holds
-/// the receivers block by block as [`block_order`] lists them, `blocks` the start of each
+/// the receivers block by block as [`block_order`](crate::pairs::pyramid::block_order) lists them, `blocks` the start of each
 /// block and the end; `size` is the image's. Every receiver's sum is made by one thread in
 /// a fixed order, so the result does not depend on scheduling.
 pub(super) fn forward_far(
@@ -610,9 +446,10 @@ pub(super) fn forward_far(
     // The table covers the sources' largest distance, as the integral of its tail must.
     let max_u = src.max_distance_px().powi(2);
     let pyramid = Pyramid::new(src, size.0, size.1);
+    let chunks = near_chunks(&pyramid);
     let int = Integral::new(table, max_u);
     let near_table = NearTable::new(table);
-    let top = pyramid.levels.len() - 1;
+    let top = pyramid.top();
     let mut out = vec![[0.0; 3]; rec.len()];
     let mut jobs = Vec::with_capacity(blocks.len().saturating_sub(1));
     let mut rest = out.as_mut_slice();
@@ -636,39 +473,16 @@ pub(super) fn forward_far(
             near.clear();
             far.clear();
             for side in 0..2 {
-                pyramid.gather(top, side, 0, lo, hi, open, near, far);
+                pyramid.gather(top, side, 0, lo, hi, open, near, &mut |t| far.push(t));
             }
             far.pad();
-            let points = &pyramid.chunks;
+            let points = &chunks;
             let receivers = out.len() as u64;
             dispatch(&mut FarJob { points, near, far, rec, table: &near_table, int: &int, first, out });
             progress.advance(receivers);
         },
     );
     out
-}
-
-/// Object pixels grouped by square blocks of [`RECEIVER_BLOCK`] pixels (blocks row-major,
-/// pixels row-major inside), and the start of each block (plus the end).
-pub(super) fn block_order(mask: &Grid<bool>) -> (Vec<u32>, Vec<usize>) {
-    let (w, h) = (mask.width, mask.height);
-    let mut pixels = Vec::new();
-    let mut starts = vec![0];
-    for br in 0..h.div_ceil(RECEIVER_BLOCK) {
-        for bc in 0..w.div_ceil(RECEIVER_BLOCK) {
-            for r in br * RECEIVER_BLOCK..((br + 1) * RECEIVER_BLOCK).min(h) {
-                for c in bc * RECEIVER_BLOCK..((bc + 1) * RECEIVER_BLOCK).min(w) {
-                    if mask.data[r * w + c] {
-                        pixels.push((r * w + c) as u32);
-                    }
-                }
-            }
-            if pixels.len() > *starts.last().expect("starts begins with 0") {
-                starts.push(pixels.len());
-            }
-        }
-    }
-    (pixels, starts)
 }
 
 #[cfg(test)]

@@ -32,10 +32,11 @@ use bssrdf_api::{
 use rayon::prelude::*;
 use serde::Deserialize;
 
-use super::far_field::{block_order, fast_opening, forward_far};
+use super::far_field::{fast_opening, forward_far};
 pub(crate) use super::table::profile_table;
 pub use super::table::{TABLE_BITS, TABLE_MIN_EXP};
 use crate::assemble::irradiance_maps::{check_eta, compute, light_directions, resolve_eta};
+use crate::pairs::pyramid::block_order;
 use crate::pairs::{
     check_surface, dispatch, mask_width_px, sweep, Kernel, ProfileTable, Receivers, Sources, TableRender,
 };
