@@ -2,7 +2,8 @@
 //! rendered by the project's own nodes in square frames of 100, 200 and 400 pixels (the
 //! sphere's diameter 90 % of the frame), each estimated once from a cold cache. Prints one
 //! table row per size: object pixels, the basis node's seconds, the estimation's seconds (every
-//! node after loading the capture) and the process's peak resident memory so far.
+//! node after loading the capture), the process's peak resident memory so far, and the dipole
+//! fit's largest error against the material (over the channels).
 //!
 //!   cargo bench --bench scaling                          # 100, 200, 400 px
 //!   BSSRDF_SCALING_SIZES=100,200,400,1000 cargo bench --bench scaling
@@ -37,8 +38,8 @@ fn main() {
     let session = session();
     let repo = env!("CARGO_MANIFEST_DIR");
     let tmp = tempfile::tempdir().unwrap();
-    println!("| frame | object pixels | basis node | estimation | peak memory |");
-    println!("| --- | --- | --- | --- | --- |");
+    println!("| frame | object pixels | basis node | estimation | peak memory | albedo error | extinction error |");
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
     for size in sizes {
         // The same sphere in millimetres at every size: 18 mm across, so the material's
         // profile covers the same share of the object and only the pixel count changes.
@@ -69,6 +70,22 @@ fn main() {
         .unwrap();
         let pixels = matte.data.iter().filter(|&&m| m).count();
         let memory = peak_memory_mb().map_or("-".into(), |mb| format!("{mb:.0} MB"));
-        println!("| {size} x {size} | {pixels} | {:.2} s | {estimation:.2} s | {memory} |", seconds("basis"));
+        // The dipole fit's largest error against the material, over the channels.
+        let dipole: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("estimate/dipole.json")).unwrap()).unwrap();
+        let worst = |key: &str| {
+            dipole["error_percent"][key]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap().abs())
+                .fold(0.0, f64::max)
+        };
+        println!(
+            "| {size} x {size} | {pixels} | {:.2} s | {estimation:.2} s | {memory} | {:.3} % | {:.3} % |",
+            seconds("basis"),
+            worst("reduced_albedo"),
+            worst("reduced_extinction")
+        );
     }
 }

@@ -16,7 +16,7 @@ impl Node for GaussianBasis {
     fn doc(&self) -> &'static str {
         "Assembles the linear system of Eq. 7-9 for m zero-mean gaussians exp(-r^2 / (2 s_h^2)) on [0, R], \
          s_h geometric from R/100 to R (zero beyond R): a_ih = Ft_i/pi * sum over all object pixel pairs, front \
-         and back, of K B_h(r), every function replaced on each of the fine distance bins by its tangent at the bin's middle, which the bin's sums of K and K r give exactly (within 1e-5 of a row's largest entry for up to 30 functions). Table 1 of the paper finds this basis \
+         and back, of K B_h(r), every function replaced on each of the fine distance bins by its tangent at the bin's middle, which the bin's sums of K and K r give exactly (within 1e-5 of a row's largest entry for up to 30 functions); far tiles of sources enter through their moments unless `exact`. Table 1 of the paper finds this basis \
          badly conditioned; it is here for comparison. Assumes the orthographic view, distant lights and the \
          surface's back (by default the mirrored front); `projection` adds the fine-binned pair kernel."
     }

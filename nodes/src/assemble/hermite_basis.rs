@@ -15,7 +15,7 @@ impl Node for HermiteBasis {
     fn doc(&self) -> &'static str {
         "Assembles the linear system of Eq. 7-9 for m Hermite polynomials H_h(t), t = 2r/R - 1, on [0, R] \
          (zero beyond R): a_ih = Ft_i/pi * sum over all object pixel pairs, front and back, of K B_h(r), \
-         every function replaced on each of the fine distance bins by its tangent at the bin's middle, which the bin's sums of K and K r give exactly (within 1e-5 of a row's largest entry for up to 30 functions). Table 1 of the paper finds it does not converge beyond 20 \
+         every function replaced on each of the fine distance bins by its tangent at the bin's middle, which the bin's sums of K and K r give exactly (within 1e-5 of a row's largest entry for up to 30 functions); far tiles of sources enter through their moments unless `exact`. Table 1 of the paper finds it does not converge beyond 20 \
          functions; it is here for comparison. Assumes the orthographic view, distant lights and the \
          surface's back (by default the mirrored front); `projection` adds the fine-binned pair kernel."
     }

@@ -16,9 +16,11 @@ impl Node for PiecewiseConstantBasis {
         "Assembles the linear system A X = B of Eq. 7-9 for m piecewise-constant basis functions, the \
          indicators of uniform bins [h R/m, (h+1) R/m): for every usable pixel i, a_ih = Ft_i/pi * sum over \
          all object pixels j of K_j [r_ij in bin h] + Kb_j [rb_ij in bin h], with K = E dA from the \
-         irradiance maps and b_i the pixel's radiance. The pair sum is exact, over every pixel pair, front and \
-         back. Assumes the orthographic view, distant lights and the back of the surface (by default the \
-         front mirrored through z = 0). With `projection`, also bins the exact pair kernel onto fine \
+         irradiance maps and b_i the pixel's radiance. The sum runs over every pixel pair, front and back: \
+         near pairs exactly, and tiles of sources far from a square of receivers through their weight and \
+         moments, spread over the bins the way their points straddle them (`exact: true` sums every pair \
+         exactly). Assumes the orthographic view, distant lights and the back of the surface (by default the \
+         front mirrored through z = 0). With `projection`, also bins the pair kernel onto fine \
          log-spaced distances for fitting analytic profiles to the same data."
     }
 
@@ -53,7 +55,7 @@ mod tests {
     fn rows(s: &Surface, irr: &bssrdf_api::Irradiance, receivers: &[u32], basis: Basis, projection: bool) -> Assembled {
         let src = Sources::new(s, irr);
         let rec = Receivers::new(s, irr, receivers.to_vec());
-        assemble(s, &src, &rec, basis, projection, &bssrdf_api::Progress::silent())
+        assemble(s, &src, &rec, basis, projection, true, &bssrdf_api::Progress::silent())
     }
 
     #[test]
@@ -104,7 +106,7 @@ mod tests {
         let ctx = bssrdf_api::RunContext::new("basis", &params, &inputs).with_progress(&sink);
         let progress = ctx.progress(rec.len() as u64);
         let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 8, radius: 5.0 };
-        assemble(&s, &src, &rec, basis, true, &progress);
+        assemble(&s, &src, &rec, basis, true, true, &progress);
         let reports = sink.0.into_inner().unwrap();
         assert!(reports.len() > 1, "{reports:?}");
         assert!(reports.iter().all(|&(done, total)| total == receivers.len() as u64 && done <= total));

@@ -15,7 +15,7 @@ impl Node for PiecewiseLinearBasis {
     fn doc(&self) -> &'static str {
         "Assembles the linear system of Eq. 7-9 for m piecewise-linear hat functions centred on m uniform \
          points over [0, R] (the representation of [MSY09]): a_ih = Ft_i/pi * sum over all object pixel pairs, \
-         front and back, of K B_h(r), exact over every pair. Within a cell a hat function is linear in r, so \
+         front and back, of K B_h(r) (far tiles of sources through their moments unless `exact`). Within a cell a hat function is linear in r, so \
          the pair sum is formed from per-cell sums of K and K r. Assumes the orthographic view, distant \
          lights and the surface's back (by default the mirrored front); `projection` adds the fine-binned \
          pair kernel for fitting analytic profiles."

@@ -189,6 +189,17 @@ impl Sources {
 }
 
 impl Receivers {
+    /// The receivers in another order: the k-th is receiver `order[k]` of these.
+    pub fn permuted(&self, order: &[usize]) -> Receivers {
+        Receivers {
+            pixel: order.iter().map(|&i| self.pixel[i]).collect(),
+            x: order.iter().map(|&i| self.x[i]).collect(),
+            y: order.iter().map(|&i| self.y[i]).collect(),
+            z: order.iter().map(|&i| self.z[i]).collect(),
+            ft_over_pi: order.iter().map(|&i| self.ft_over_pi[i]).collect(),
+        }
+    }
+
     /// Receivers at `pixels` (row-major indices inside the mask), with exit transmittance
     /// from the irradiance maps.
     pub fn new(surface: &Surface, irradiance: &Irradiance, pixels: Vec<u32>) -> Receivers {

@@ -486,7 +486,7 @@ mod tests {
         let src = Sources::new(&s, &irr);
         let rec = Receivers::new(&s, &irr, pixels.clone());
         for projection in [false, true] {
-            let rows = assemble(&s, &src, &rec, basis, projection, &bssrdf_api::Progress::silent()).rows;
+            let rows = assemble(&s, &src, &rec, basis, projection, true, &bssrdf_api::Progress::silent()).rows;
             for (i, &p) in pixels.iter().enumerate() {
                 for c in 0..3 {
                     let aw: f64 = (0..12).map(|h| rows[(i * 3 + c) * 12 + h] * w[c][h]).sum();

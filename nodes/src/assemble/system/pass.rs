@@ -23,6 +23,7 @@
 use bssrdf_api::{Basis, BasisKind, KernelProjection, Progress, Surface};
 use rayon::prelude::*;
 
+use super::far::{receiver_squares, FarField, FarList, Steps};
 use super::projection::{finish_projection, project_block, projected_channels, scale_single_channel, ProjAcc};
 use crate::pairs::{dispatch, BinInfo, Binner, Kernel, LitPoints, MomentScatter, Receivers, Sources, WeightBasis};
 
@@ -89,6 +90,8 @@ struct Worker {
     s0: Vec<f64>,
     s1: Vec<f64>,
     proj: Option<ProjAcc>,
+    /// The far field's step densities.
+    steps: Steps,
 }
 
 /// Everything the per-block kernel needs, shared by all workers.
@@ -107,6 +110,8 @@ struct Setup<'a> {
     /// The tangent coefficients of a smooth basis.
     smooth: Option<SmoothTable>,
     projection: bool,
+    /// The far field, unless every pair is summed (`exact`).
+    far: Option<&'a FarField>,
 }
 
 struct BlockJob<'a, 'b, const R: usize, const S: usize> {
@@ -115,6 +120,8 @@ struct BlockJob<'a, 'b, const R: usize, const S: usize> {
     /// Receivers first..first + rows.len() / (3 m); rows laid out `[i][c][h]`.
     first: usize,
     rows: &'b mut [f64],
+    /// With the far field: the near points and far tiles that the block's receivers see.
+    lists: Option<(&'b LitPoints, &'b FarList)>,
 }
 
 impl Histogram {
@@ -142,7 +149,14 @@ impl<const R: usize, const S: usize> Kernel for BlockJob<'_, '_, R, S> {
             let w = &mut *self.worker;
             let this = &mut self.rows[b * 3 * m..(b + 1) * 3 * m];
             let at = (rx, ry, rz);
-            w.histogram.sweep::<R, S>(s.binner, s.points, at);
+            match (self.lists, s.far.as_ref()) {
+                (Some((near, far)), Some(field)) => {
+                    w.histogram.sweep::<R, S>(s.binner, near, at);
+                    let r = [rx as f64, ry as f64, rz as f64];
+                    field.deposit::<R, S>(&s.binner, far, r, &mut w.steps, &mut w.histogram.sums);
+                }
+                _ => w.histogram.sweep::<R, S>(s.binner, s.points, at),
+            }
             let h = &mut w.histogram;
             hist_rows::<R, S>(&s.basis, s.ps, &s.cells, s.smooth.as_ref(), &h.sums, &mut h.basis_rows);
             for c in 0..3 {
@@ -299,13 +313,14 @@ pub(crate) struct Assembled {
 }
 
 /// Assemble rows (and the projection) for `basis` over `receivers`, advancing `progress` by
-/// one per receiver.
+/// one per receiver: every pair summed when `exact`, else with the far field of [`super::far`].
 pub(crate) fn assemble(
     surface: &Surface,
     src: &Sources,
     rec: &Receivers,
     basis: Basis,
     projection: bool,
+    exact: bool,
     progress: &Progress,
 ) -> Assembled {
     let max_u = src.max_distance_px().powi(2);
@@ -316,20 +331,62 @@ pub(crate) fn assemble(
     let smooth = is_smooth(&basis).then(|| SmoothTable::new(&basis, ps, &info));
     let weights = WeightBasis::new(src);
     let points = LitPoints::new(src, &weights);
-    let setup = Setup { basis, ps, weights: &weights, points: &points, rec, binner, info, cells, smooth, projection };
-    match weights.rank() {
-        0 | 1 => assemble_with::<1, 2>(&setup, progress),
-        2 => assemble_with::<2, 4>(&setup, progress),
-        _ => assemble_with::<3, 8>(&setup, progress),
+    let size = (surface.width(), surface.height());
+    if exact {
+        let setup = Setup {
+            basis,
+            ps,
+            weights: &weights,
+            points: &points,
+            rec,
+            binner,
+            info,
+            cells,
+            smooth,
+            projection,
+            far: None,
+        };
+        return match weights.rank() {
+            0 | 1 => assemble_with::<1, 2>(&setup, progress),
+            2 => assemble_with::<2, 4>(&setup, progress),
+            _ => assemble_with::<3, 8>(&setup, progress),
+        };
     }
+    let field = FarField::new(src, size, &weights.channels, &binner);
+    let (order, starts) = receiver_squares(&rec.pixel, size.0);
+    let squared = rec.permuted(&order);
+    let setup = Setup {
+        basis,
+        ps,
+        weights: &weights,
+        points: &points,
+        rec: &squared,
+        binner,
+        info,
+        cells,
+        smooth,
+        projection,
+        far: Some(&field),
+    };
+    let out = match weights.rank() {
+        0 | 1 => assemble_far_with::<1, 2>(&setup, &starts, progress),
+        2 => assemble_far_with::<2, 4>(&setup, &starts, progress),
+        _ => assemble_far_with::<3, 8>(&setup, &starts, progress),
+    };
+    // Back to the receivers' order.
+    let row_len = 3 * basis.count;
+    let mut rows = vec![0.0; out.rows.len()];
+    for (k, &i) in order.iter().enumerate() {
+        rows[i * row_len..(i + 1) * row_len].copy_from_slice(&out.rows[k * row_len..(k + 1) * row_len]);
+    }
+    Assembled { rows, projection: out.projection }
 }
 
-/// [`assemble`] for a weight basis of R channels, histogram slots of S floats.
-fn assemble_with<const R: usize, const S: usize>(setup: &Setup, progress: &Progress) -> Assembled {
-    let (m, bins, n) = (setup.basis.count, setup.binner.bins(), setup.rec.len());
+/// A worker's scratch for an assembly of `setup` in weight-basis channels R, slots of S.
+fn new_worker<const R: usize, const S: usize>(setup: &Setup) -> Worker {
+    let (m, bins) = (setup.basis.count, setup.binner.bins());
     let projection = setup.projection;
-    let mut rows = vec![0.0; n * 3 * m];
-    let new_worker = || Worker {
+    Worker {
         histogram: Histogram {
             hist: vec![0.0; MomentScatter::<R, S>::len(bins)],
             sums: vec![],
@@ -338,7 +395,79 @@ fn assemble_with<const R: usize, const S: usize>(setup: &Setup, progress: &Progr
         s0: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
         s1: if projection { vec![0.0; BLOCK * 3 * bins] } else { vec![] },
         proj: projection.then(|| ProjAcc::new(m, bins, projected_channels(setup.weights))),
-    };
+        steps: Steps::default(),
+    }
+}
+
+/// The projection from the workers' partial sums, added in their fixed order.
+fn merge_projection(setup: &Setup, partials: Vec<Option<ProjAcc>>) -> Option<[KernelProjection; 3]> {
+    let (m, bins) = (setup.basis.count, setup.binner.bins());
+    let mut acc = partials.into_iter().flatten().reduce(ProjAcc::add);
+    if let Some(acc) = acc.as_mut() {
+        scale_single_channel(acc, setup.weights, m, bins);
+    }
+    acc.map(|acc| finish_projection(&acc, &setup.info, m, bins, setup.ps))
+}
+
+/// [`assemble_with`] with the far field: `setup.rec` holds the receivers square by square,
+/// `starts` the start of each square (then the end), and each square gets one near list
+/// and one far list. Rows come out in the order of `setup.rec`.
+fn assemble_far_with<const R: usize, const S: usize>(
+    setup: &Setup,
+    starts: &[usize],
+    progress: &Progress,
+) -> Assembled {
+    let (m, n) = (setup.basis.count, setup.rec.len());
+    let field = setup.far.expect("the far path has a far field");
+    let rec = setup.rec;
+    let row_len = 3 * m;
+    let mut rows = vec![0.0; n * row_len];
+    // Segments of whole squares, fixed by the receivers alone: the projection's partial sums
+    // are added in their order whatever the threads.
+    let squares = starts.len() - 1;
+    let per_segment = squares.div_ceil(SEGMENTS).max(1);
+    let mut segments = Vec::new();
+    let mut rest = rows.as_mut_slice();
+    for first in (0..squares).step_by(per_segment) {
+        let end = (first + per_segment).min(squares);
+        let (mine, tail) = rest.split_at_mut((starts[end] - starts[first]) * row_len);
+        segments.push((first..end, mine));
+        rest = tail;
+    }
+    let partials: Vec<Option<ProjAcc>> = segments
+        .into_par_iter()
+        .map(|(range, mut out)| {
+            let mut worker = new_worker::<R, S>(setup);
+            let mut scratch = Vec::new();
+            let mut near = LitPoints { len: 0, x: vec![], y: vec![], z: vec![], weights: vec![] };
+            let mut far = FarList::default();
+            for q in range {
+                let (first, end) = (starts[q], starts[q + 1]);
+                let mut lo = [f64::INFINITY; 3];
+                let mut hi = [f64::NEG_INFINITY; 3];
+                for i in first..end {
+                    for (d, v) in [rec.x[i], rec.y[i], rec.z[i]].into_iter().enumerate() {
+                        lo[d] = lo[d].min(v as f64);
+                        hi[d] = hi[d].max(v as f64);
+                    }
+                }
+                field.gather(lo, hi, &mut scratch, &mut near, &mut far);
+                let (rows, tail) = std::mem::take(&mut out).split_at_mut((end - first) * row_len);
+                out = tail;
+                let mut job = BlockJob::<R, S> { setup, worker: &mut worker, first, rows, lists: Some((&near, &far)) };
+                dispatch(&mut job);
+                progress.advance((end - first) as u64);
+            }
+            worker.proj
+        })
+        .collect();
+    Assembled { rows, projection: merge_projection(setup, partials) }
+}
+
+/// [`assemble`] for a weight basis of R channels, histogram slots of S floats.
+fn assemble_with<const R: usize, const S: usize>(setup: &Setup, progress: &Progress) -> Assembled {
+    let (m, n) = (setup.basis.count, setup.rec.len());
+    let mut rows = vec![0.0; n * 3 * m];
     // The projection sums over all receivers; partial sums over a fixed partition, added in
     // order, make it bit-for-bit the same whatever the thread count or scheduling.
     let row_len = BLOCK * 3 * m;
@@ -348,23 +477,18 @@ fn assemble_with<const R: usize, const S: usize>(setup: &Setup, progress: &Progr
         .par_chunks_mut(blocks_per_segment * row_len)
         .enumerate()
         .map(|(segment, out)| {
-            let mut worker = new_worker();
+            let mut worker = new_worker::<R, S>(setup);
             for (b, out) in out.chunks_mut(row_len).enumerate() {
                 let first = (segment * blocks_per_segment + b) * BLOCK;
                 let receivers = out.len() / (3 * m);
-                let mut job = BlockJob::<R, S> { setup, worker: &mut worker, first, rows: out };
+                let mut job = BlockJob::<R, S> { setup, worker: &mut worker, first, rows: out, lists: None };
                 dispatch(&mut job);
                 progress.advance(receivers as u64);
             }
             worker.proj
         })
         .collect();
-    let mut acc = partials.into_iter().flatten().reduce(ProjAcc::add);
-    if let Some(acc) = acc.as_mut() {
-        scale_single_channel(acc, setup.weights, m, bins);
-    }
-    let projection = acc.map(|acc| finish_projection(&acc, &setup.info, m, bins, setup.ps));
-    Assembled { rows, projection }
+    Assembled { rows, projection: merge_projection(setup, partials) }
 }
 
 #[cfg(test)]
@@ -401,15 +525,17 @@ mod tests {
         let src = Sources::new(&s, &irr);
         let rec = Receivers::new(&s, &irr, receivers);
         let basis = Basis { kind: BasisKind::PiecewiseConstant, count: 12, radius: 30.0 * s.pixel_size };
-        let on = |threads: usize| {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
-            let out = pool.install(|| assemble(&s, &src, &rec, basis, true, &Progress::silent()));
-            let p = out.projection.expect("projection requested");
-            (out.rows, p.map(|k| (k.weight.data, k.centroid.data)))
-        };
-        let one = on(1);
-        for threads in [2, 3, 7] {
-            assert!(one == on(threads), "{threads} threads changed the sums");
+        for exact in [true, false] {
+            let on = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let out = pool.install(|| assemble(&s, &src, &rec, basis, true, exact, &Progress::silent()));
+                let p = out.projection.expect("projection requested");
+                (out.rows, p.map(|k| (k.weight.data, k.centroid.data)))
+            };
+            let one = on(1);
+            for threads in [2, 3, 7] {
+                assert!(one == on(threads), "{threads} threads changed the sums (exact: {exact})");
+            }
         }
     }
 }
