@@ -17,8 +17,9 @@
 //!   pair.
 //!
 //! The histogram adds the weights of the channels of a [`WeightBasis`] (one for a single
-//! light) in f32 and expands them to RGB per bin in f64. It visits the lit front and back
-//! points only ([`LitPoints`]); the other pairs add zero.
+//! light) in f32 and expands them to RGB per bin in f64. With `exact` it visits every lit
+//! front and back point ([`LitPoints`]; the other pairs add zero); otherwise the near points
+//! of the receiver's square, and the far tiles add their sums through [`super::far`].
 
 use bssrdf_api::{Basis, BasisKind, KernelProjection, Progress, Surface};
 use rayon::prelude::*;
@@ -99,8 +100,8 @@ struct Setup<'a> {
     basis: Basis,
     ps: f64,
     weights: &'a WeightBasis,
-    /// The lit points of `src`: the pairs the histogram visits.
-    points: &'a LitPoints,
+    /// What a receiver's histogram sweeps.
+    sources: SourceSweep<'a>,
     rec: &'a Receivers,
     binner: Binner,
     info: Vec<Option<BinInfo>>,
@@ -110,8 +111,13 @@ struct Setup<'a> {
     /// The tangent coefficients of a smooth basis.
     smooth: Option<SmoothTable>,
     projection: bool,
-    /// The far field, unless every pair is summed (`exact`).
-    far: Option<&'a FarField>,
+}
+
+/// The sources of an assembly: every lit point (`exact`), or the far field, whose jobs carry
+/// the near points and far tiles of their square of receivers.
+enum SourceSweep<'a> {
+    AllPairs(&'a LitPoints),
+    FarField(&'a FarField),
 }
 
 struct BlockJob<'a, 'b, const R: usize, const S: usize> {
@@ -149,13 +155,14 @@ impl<const R: usize, const S: usize> Kernel for BlockJob<'_, '_, R, S> {
             let w = &mut *self.worker;
             let this = &mut self.rows[b * 3 * m..(b + 1) * 3 * m];
             let at = (rx, ry, rz);
-            match (self.lists, s.far.as_ref()) {
-                (Some((near, far)), Some(field)) => {
+            match (&s.sources, self.lists) {
+                (SourceSweep::AllPairs(points), _) => w.histogram.sweep::<R, S>(s.binner, points, at),
+                (SourceSweep::FarField(field), Some((near, far))) => {
                     w.histogram.sweep::<R, S>(s.binner, near, at);
                     let r = [rx as f64, ry as f64, rz as f64];
                     field.deposit::<R, S>(&s.binner, far, r, &mut w.steps, &mut w.histogram.sums);
                 }
-                _ => w.histogram.sweep::<R, S>(s.binner, s.points, at),
+                (SourceSweep::FarField(_), None) => unreachable!("a far-field job carries its square's lists"),
             }
             let h = &mut w.histogram;
             hist_rows::<R, S>(&s.basis, s.ps, &s.cells, s.smooth.as_ref(), &h.sums, &mut h.basis_rows);
@@ -330,21 +337,20 @@ pub(crate) fn assemble(
     let cells = bin_cells(&info, basis.count);
     let smooth = is_smooth(&basis).then(|| SmoothTable::new(&basis, ps, &info));
     let weights = WeightBasis::new(src);
-    let points = LitPoints::new(src, &weights);
     let size = (surface.width(), surface.height());
     if exact {
+        let points = LitPoints::new(src, &weights);
         let setup = Setup {
             basis,
             ps,
             weights: &weights,
-            points: &points,
+            sources: SourceSweep::AllPairs(&points),
             rec,
             binner,
             info,
             cells,
             smooth,
             projection,
-            far: None,
         };
         return match weights.rank() {
             0 | 1 => assemble_with::<1, 2>(&setup, progress),
@@ -359,14 +365,13 @@ pub(crate) fn assemble(
         basis,
         ps,
         weights: &weights,
-        points: &points,
+        sources: SourceSweep::FarField(&field),
         rec: &squared,
         binner,
         info,
         cells,
         smooth,
         projection,
-        far: Some(&field),
     };
     let out = match weights.rank() {
         0 | 1 => assemble_far_with::<1, 2>(&setup, &starts, progress),
@@ -418,7 +423,7 @@ fn assemble_far_with<const R: usize, const S: usize>(
     progress: &Progress,
 ) -> Assembled {
     let (m, n) = (setup.basis.count, setup.rec.len());
-    let field = setup.far.expect("the far path has a far field");
+    let SourceSweep::FarField(field) = setup.sources else { unreachable!("assemble_far_with runs the far field") };
     let rec = setup.rec;
     let row_len = 3 * m;
     let mut rows = vec![0.0; n * row_len];
