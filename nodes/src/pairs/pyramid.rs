@@ -148,6 +148,20 @@ impl Pyramid {
     }
 }
 
+/// The squared distances from a receiver to the points of a tile whose centroid is x away
+/// (x = c - r): their weighted mean, u + tr M with u = |x|^2, and x^T M x, a quarter of their
+/// variance (M the tile's second moments per unit weight, xx, yy, zz, xy, xz, yz), to first
+/// order in the tile's size over its distance.
+#[inline(always)]
+pub(crate) fn squared_distance_spread(x: [f64; 3], m: [f64; 6], trace: f64) -> (f64, f64) {
+    let u = x[0] * x[0] + x[1] * x[1] + x[2] * x[2];
+    let q = x[0] * x[0] * m[0]
+        + x[1] * x[1] * m[1]
+        + x[2] * x[2] * m[2]
+        + 2.0 * (x[0] * x[1] * m[3] + x[0] * x[2] * m[4] + x[1] * x[2] * m[5]);
+    (u + trace, q)
+}
+
 /// The summary of a tile from its children's (parallel-axis rule for the moments).
 fn merge<'a, I: Iterator<Item = &'a TileSide>>(kids: impl Fn() -> I) -> TileSide {
     let mut s = TileSide::default();

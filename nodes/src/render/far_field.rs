@@ -31,7 +31,7 @@
 use bssrdf_api::Profile;
 use rayon::prelude::*;
 
-use crate::pairs::pyramid::{Opening, Pyramid, TileSide};
+use crate::pairs::pyramid::{squared_distance_spread, Opening, Pyramid, TileSide};
 use crate::pairs::{dispatch, pair_u, Binner, Kernel, ProfileTable, Receivers, Sources, LANES};
 
 /// When a tile may stand for its points, for smooth profiles and for profiles with jumps.
@@ -374,12 +374,7 @@ fn far_sum(int: &Integral, far: &FarPoints, r: [f64; 3]) -> [f64; 3] {
         let mut hi = [0f64; LANES];
         for l in 0..LANES {
             let x = [c[0][l] - r[0], c[1][l] - r[1], c[2][l] - r[2]];
-            let u = x[0] * x[0] + x[1] * x[1] + x[2] * x[2];
-            let q = x[0] * x[0] * m[0][l]
-                + x[1] * x[1] * m[1][l]
-                + x[2] * x[2] * m[2][l]
-                + 2.0 * (x[0] * x[1] * m[3][l] + x[0] * x[2] * m[4][l] + x[1] * x[2] * m[5][l]);
-            let mean = u + trace[l];
+            let (mean, q) = squared_distance_spread(x, std::array::from_fn(|e| m[e][l]), trace[l]);
             // A floor on the width keeps the quotient finite; at 1e-6 u it changes nothing.
             // The width is taken in f32: its rounding moves the box by 1e-7 of its size,
             // and f64 square roots cost several times more.

@@ -21,7 +21,7 @@
 //!
 //! [`MomentScatter`]: crate::pairs::MomentScatter
 
-use crate::pairs::pyramid::{Opening, Pyramid, TileSide, RECEIVER_BLOCK};
+use crate::pairs::pyramid::{squared_distance_spread, Opening, Pyramid, TileSide, RECEIVER_BLOCK};
 use crate::pairs::{Binner, LitPoints, Sources, BLOCK_POINTS, LANES};
 
 /// When a tile may stand for its points in a row: the opening of `render`'s far field for
@@ -143,12 +143,7 @@ impl FarField {
             let (mut ba, mut bb) = ([0usize; LANES], [0usize; LANES]);
             for l in 0..LANES {
                 let x = [c[0][l] - r[0], c[1][l] - r[1], c[2][l] - r[2]];
-                let u = x[0] * x[0] + x[1] * x[1] + x[2] * x[2];
-                let q = x[0] * x[0] * m[0][l]
-                    + x[1] * x[1] * m[1][l]
-                    + x[2] * x[2] * m[2][l]
-                    + 2.0 * (x[0] * x[1] * m[3][l] + x[0] * x[2] * m[4][l] + x[1] * x[2] * m[5][l]);
-                let mean = u + trace[l];
+                let (mean, q) = squared_distance_spread(x, std::array::from_fn(|e| m[e][l]), trace[l]);
                 // A box of half-width sqrt(3) sigma has the variance 4 x^T M x; the floor
                 // keeps its density finite and changes nothing at 1e-6 of u.
                 let half = (12.0 * q.max(0.0)).sqrt().max(1e-6 * mean + 1e-30);
