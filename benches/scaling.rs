@@ -2,8 +2,9 @@
 //! rendered by the project's own nodes in square frames of 100, 200 and 400 pixels (the
 //! sphere's diameter 90 % of the frame), each estimated once from a cold cache. Prints one
 //! table row per size: object pixels, the basis node's seconds, the estimation's seconds (every
-//! node after loading the capture), the process's peak resident memory so far, and the dipole
-//! fit's largest error against the material (over the channels).
+//! node after loading the capture), the process's peak resident memory so far, the dipole
+//! fit's largest error against the material (over the channels), and the seconds of the
+//! single-image graph on the same photo and matte with downscaling off.
 //!
 //!   cargo bench --bench scaling                          # 100, 200, 400 px
 //!   BSSRDF_SCALING_SIZES=100,200,400,1000 cargo bench --bench scaling
@@ -38,8 +39,11 @@ fn main() {
     let session = session();
     let repo = env!("CARGO_MANIFEST_DIR");
     let tmp = tempfile::tempdir().unwrap();
-    println!("| frame | object pixels | basis node | estimation | peak memory | albedo error | extinction error |");
-    println!("| --- | --- | --- | --- | --- | --- | --- |");
+    println!(
+        "| frame | object pixels | basis node | estimation | peak memory | albedo error | extinction error | \
+         single-image graph, full resolution |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
     for size in sizes {
         // The same sphere in millimetres at every size: 18 mm across, so the material's
         // profile covers the same share of the object and only the pixel count changes.
@@ -81,8 +85,18 @@ fn main() {
                 .map(|v| v.as_f64().unwrap().abs())
                 .fold(0.0, f64::max)
         };
+        // The same photo and matte through the single-image graph, downscaling off (after the
+        // memory reading, which is the controlled graph's).
+        let sets = [
+            format!("image.path={}", capture.join("image.exr").display()),
+            format!("matte.path={}", capture.join("matte.png").display()),
+            "downscale.keep_full_resolution=true".into(),
+        ];
+        let config = RunConfig { no_cache: true, out_dir: Some(dir.join("single")), ..Default::default() };
+        let single = session.run(&session.request(format!("{repo}/graphs/single-image.ron"), &sets, &[]), &config);
+        let single = single.unwrap().report.nodes.iter().map(|n| n.seconds).sum::<f64>();
         println!(
-            "| {size} x {size} | {pixels} | {:.2} s | {estimation:.2} s | {memory} | {:.3} % | {:.3} % |",
+            "| {size} x {size} | {pixels} | {:.2} s | {estimation:.2} s | {memory} | {:.3} % | {:.3} % | {single:.2} s |",
             seconds("basis"),
             worst("reduced_albedo"),
             worst("reduced_extinction")
