@@ -1,6 +1,7 @@
 //! Benchmarks of the pair kernel on the controlled capture's size: a 200 x 200 sphere of
 //! 0.14 mm pixels (about 16,000 object pixels, 2 x 16k x 16k pairs per pass, of which the
-//! histogram kernels visit those with a lit point), through the nodes as the engine runs them.
+//! histogram kernels visit those with a lit point), through the nodes as the engine runs them:
+//! the assembly with its far field (the default) and with every pair summed (`/exact`).
 //!
 //! `cargo bench -p bssrdf-nodes --bench assembly -- --warm-up-time 1 --measurement-time 3`
 
@@ -49,11 +50,14 @@ fn bench(c: &mut Criterion) {
     group.throughput(Throughput::Elements(pairs));
     group.sample_size(10);
     let assembly_inputs = [("image", image), ("usable", matte), ("surface", surface), ("irradiance", irradiance)];
-    for projection in [true, false] {
-        let name = if projection { "piecewise_constant/projection" } else { "piecewise_constant/rows_only" };
-        group.bench_function(name, |b| {
-            b.iter(|| run(&PiecewiseConstantBasis, &[("projection", ron::Value::Bool(projection))], &assembly_inputs))
-        });
+    // The default far field, and every pair summed (`exact`).
+    for exact in [false, true] {
+        for projection in [true, false] {
+            let rows = if projection { "projection" } else { "rows_only" };
+            let name = format!("piecewise_constant/{rows}{}", if exact { "/exact" } else { "" });
+            let params = [("projection", ron::Value::Bool(projection)), ("exact", ron::Value::Bool(exact))];
+            group.bench_function(name, |b| b.iter(|| run(&PiecewiseConstantBasis, &params, &assembly_inputs)));
+        }
     }
     // A smooth basis at Table 1's largest size: the same histogram, then each function's
     // tangent on every fine bin.
