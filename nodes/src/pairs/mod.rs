@@ -189,6 +189,19 @@ impl Sources {
 }
 
 impl Receivers {
+    /// The box around receivers `range` (pixel units).
+    pub fn bounding_box(&self, range: std::ops::Range<usize>) -> ([f64; 3], [f64; 3]) {
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for i in range {
+            for (d, v) in [self.x[i], self.y[i], self.z[i]].into_iter().enumerate() {
+                lo[d] = lo[d].min(v as f64);
+                hi[d] = hi[d].max(v as f64);
+            }
+        }
+        (lo, hi)
+    }
+
     /// The receivers in another order: the k-th is receiver `order[k]` of these.
     pub fn permuted(&self, order: &[usize]) -> Receivers {
         Receivers {

@@ -42,19 +42,22 @@ impl LitPoints {
             }
         }
         pts.len = pts.x.len();
-        // Padding repeats a real position (distances stay in range) with zero weight.
-        let (px, py, pz) = match pts.len {
-            0 => (src.x[0], src.y[0], src.zf[0]),
-            n => (pts.x[n - 1], pts.y[n - 1], pts.z[n - 1]),
-        };
-        let padded = pts.len.div_ceil(BLOCK_POINTS) * BLOCK_POINTS;
-        pts.x.resize(padded, px);
-        pts.y.resize(padded, py);
-        pts.z.resize(padded, pz);
-        for w in &mut pts.weights {
+        pts.pad_to_blocks();
+        pts
+    }
+
+    /// Pad to whole blocks of [`BLOCK_POINTS`] with zero-weight copies of the last point (a
+    /// real position, so distances stay in range); `len` keeps the real count.
+    pub fn pad_to_blocks(&mut self) {
+        let Some(last) = self.x.len().checked_sub(1) else { return };
+        let padded = self.x.len().div_ceil(BLOCK_POINTS) * BLOCK_POINTS;
+        let (px, py, pz) = (self.x[last], self.y[last], self.z[last]);
+        self.x.resize(padded, px);
+        self.y.resize(padded, py);
+        self.z.resize(padded, pz);
+        for w in &mut self.weights {
             w.resize(padded, 0.0);
         }
-        pts
     }
 }
 

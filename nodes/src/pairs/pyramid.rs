@@ -205,22 +205,79 @@ fn box_distance(p: [f64; 3], lo: [f64; 3], hi: [f64; 3]) -> f64 {
 /// Object pixels grouped by square blocks of [`RECEIVER_BLOCK`] pixels (blocks row-major,
 /// pixels row-major inside), and the start of each block (plus the end).
 pub(crate) fn block_order(mask: &Grid<bool>) -> (Vec<u32>, Vec<usize>) {
-    let (w, h) = (mask.width, mask.height);
-    let mut pixels = Vec::new();
+    let pixels: Vec<u32> = (0..mask.len()).filter(|&p| mask.data[p]).map(|p| p as u32).collect();
+    let (order, starts) = receiver_squares(&pixels, mask.width);
+    (order.iter().map(|&i| pixels[i]).collect(), starts)
+}
+
+/// Pixels (row-major indices of an image `width` wide) grouped by squares of
+/// [`RECEIVER_BLOCK`] pixels, squares row-major and the pixels in their given order inside:
+/// the permutation (the k-th pixel in square order is pixel `order[k]`) and the start of
+/// each square, then the end.
+pub(crate) fn receiver_squares(pixels: &[u32], width: usize) -> (Vec<usize>, Vec<usize>) {
+    let square = |p: u32| {
+        let (row, col) = (p as usize / width, p as usize % width);
+        (row / RECEIVER_BLOCK, col / RECEIVER_BLOCK)
+    };
+    let mut order: Vec<usize> = (0..pixels.len()).collect();
+    order.sort_by_key(|&i| (square(pixels[i]), i));
     let mut starts = vec![0];
-    for br in 0..h.div_ceil(RECEIVER_BLOCK) {
-        for bc in 0..w.div_ceil(RECEIVER_BLOCK) {
-            for r in br * RECEIVER_BLOCK..((br + 1) * RECEIVER_BLOCK).min(h) {
-                for c in bc * RECEIVER_BLOCK..((bc + 1) * RECEIVER_BLOCK).min(w) {
-                    if mask.data[r * w + c] {
-                        pixels.push((r * w + c) as u32);
-                    }
-                }
-            }
-            if pixels.len() > *starts.last().expect("starts begins with 0") {
-                starts.push(pixels.len());
-            }
+    for k in 1..order.len() {
+        if square(pixels[order[k]]) != square(pixels[order[k - 1]]) {
+            starts.push(k);
         }
     }
-    (pixels, starts)
+    if !order.is_empty() {
+        starts.push(order.len());
+    }
+    (order, starts)
+}
+
+/// Far tile summaries for a block of receivers, SoA in f64, in chosen channels of the tiles'
+/// weights; padded to whole chunks of [`LANES`] by [`TileList::pad`].
+#[derive(Default)]
+pub(crate) struct TileList {
+    pub c: [Vec<f64>; 3],
+    /// `k[p][t]`: weight of listed channel p (zero for channels not listed).
+    pub k: [Vec<f64>; 3],
+    /// Second moments per unit weight (xx, yy, zz, xy, xz, yz), and their trace.
+    pub m: [Vec<f64>; 6],
+    pub trace: Vec<f64>,
+}
+
+impl TileList {
+    /// Add tile `t` with its weights in `channels` (indices into its RGB weights).
+    pub fn push(&mut self, t: &TileSide, channels: &[usize]) {
+        for d in 0..3 {
+            self.c[d].push(t.c[d]);
+        }
+        for (p, k) in self.k.iter_mut().enumerate() {
+            k.push(channels.get(p).map_or(0.0, |&ch| t.k[ch]));
+        }
+        for e in 0..6 {
+            self.m[e].push(t.m[e]);
+        }
+        self.trace.push(t.m[0] + t.m[1] + t.m[2]);
+    }
+
+    pub fn len(&self) -> usize {
+        self.trace.len()
+    }
+
+    pub fn clear(&mut self) {
+        self.c.iter_mut().chain(&mut self.k).chain(&mut self.m).for_each(Vec::clear);
+        self.trace.clear();
+    }
+
+    /// Pad to whole chunks with zero-weight copies of the last tile (far from every
+    /// receiver of the block, as the tile is).
+    pub fn pad(&mut self) {
+        let Some(last) = self.len().checked_sub(1) else { return };
+        while !self.len().is_multiple_of(LANES) {
+            let copy = |v: &mut Vec<f64>| v.push(v[last]);
+            self.c.iter_mut().chain(&mut self.m).for_each(copy);
+            copy(&mut self.trace);
+            self.k.iter_mut().for_each(|k| k.push(0.0));
+        }
+    }
 }

@@ -31,7 +31,7 @@
 use bssrdf_api::Profile;
 use rayon::prelude::*;
 
-use crate::pairs::pyramid::{squared_distance_spread, Opening, Pyramid, TileSide};
+use crate::pairs::pyramid::{squared_distance_spread, Opening, Pyramid, TileList};
 use crate::pairs::{dispatch, pair_u, Binner, Kernel, ProfileTable, Receivers, Sources, LANES};
 
 /// When a tile may stand for its points, for smooth profiles and for profiles with jumps.
@@ -168,53 +168,8 @@ fn near_terms<const N: usize>(table: &NearTable, pts: &Points, chunks: &[u32], r
     std::array::from_fn(|c| acc[c].iter().sum())
 }
 
-/// Tile summaries for the far field, SoA in f64.
-#[derive(Default)]
-struct FarPoints {
-    c: [Vec<f64>; 3],
-    k: [Vec<f64>; 3],
-    /// Second moments per unit weight (xx, yy, zz, xy, xz, yz), and their trace.
-    m: [Vec<f64>; 6],
-    trace: Vec<f64>,
-}
-
-impl FarPoints {
-    fn push(&mut self, t: &TileSide) {
-        for d in 0..3 {
-            self.c[d].push(t.c[d]);
-            self.k[d].push(t.k[d]);
-        }
-        for e in 0..6 {
-            self.m[e].push(t.m[e]);
-        }
-        self.trace.push(t.m[0] + t.m[1] + t.m[2]);
-    }
-
-    fn len(&self) -> usize {
-        self.trace.len()
-    }
-
-    fn clear(&mut self) {
-        self.c.iter_mut().chain(&mut self.k).chain(&mut self.m).for_each(Vec::clear);
-        self.trace.clear();
-    }
-
-    /// Pad to whole chunks with zero-weight copies of the last tile (far from every
-    /// receiver of the block, as the tile is).
-    fn pad(&mut self) {
-        let Some(last) = self.trace.len().checked_sub(1) else { return };
-        while !self.trace.len().is_multiple_of(LANES) {
-            for d in 0..3 {
-                self.c[d].push(self.c[d][last]);
-                self.k[d].push(0.0);
-            }
-            for e in 0..6 {
-                self.m[e].push(self.m[e][last]);
-            }
-            self.trace.push(self.trace[last]);
-        }
-    }
-}
+/// The far lists carry all three channels.
+const RGB: [usize; 3] = [0, 1, 2];
 
 /// G(u) = the integral of the tabulated g(u') = Rd(sqrt(u')) du' from 0 to u, per channel, in
 /// f64: a quartic per bin of the [`ProfileTable`] on top of the integral up to the bin. The
@@ -359,7 +314,7 @@ impl Integral {
 /// and spreads a jump of a piecewise-constant profile the way the tile's points straddle
 /// it, instead of putting the whole tile on one side.
 #[inline(always)]
-fn far_sum(int: &Integral, far: &FarPoints, r: [f64; 3]) -> [f64; 3] {
+fn far_sum(int: &Integral, far: &TileList, r: [f64; 3]) -> [f64; 3] {
     // Chunks of LANES points, every step lane-wise in vector registers (the table reads
     // are gathers), and each lane keeps its own partial sums (a fixed order).
     let mut acc = [[0f64; LANES]; 3];
@@ -400,7 +355,7 @@ fn far_sum(int: &Integral, far: &FarPoints, r: [f64; 3]) -> [f64; 3] {
 struct FarJob<'a> {
     points: &'a Points,
     near: &'a [u32],
-    far: &'a FarPoints,
+    far: &'a TileList,
     rec: &'a Receivers,
     table: &'a NearTable,
     int: &'a Integral,
@@ -455,20 +410,13 @@ pub(super) fn forward_far(
     }
     // Each worker reuses its two lists from block to block.
     jobs.into_par_iter().for_each_init(
-        || (Vec::new(), FarPoints::default()),
+        || (Vec::new(), TileList::default()),
         |(near, far), (first, out)| {
-            let mut lo = [f64::INFINITY; 3];
-            let mut hi = [f64::NEG_INFINITY; 3];
-            for i in first..first + out.len() {
-                for (d, v) in [rec.x[i], rec.y[i], rec.z[i]].into_iter().enumerate() {
-                    lo[d] = lo[d].min(v as f64);
-                    hi[d] = hi[d].max(v as f64);
-                }
-            }
+            let (lo, hi) = rec.bounding_box(first..first + out.len());
             near.clear();
             far.clear();
             for side in 0..2 {
-                pyramid.gather(top, side, 0, lo, hi, open, near, &mut |t| far.push(t));
+                pyramid.gather(top, side, 0, lo, hi, open, near, &mut |t| far.push(t, &RGB));
             }
             far.pad();
             let points = &chunks;

@@ -4,7 +4,7 @@
 //! hundred tiles instead of every source.
 //!
 //! - Sources are the tiles of [`Pyramid`] (4^k x 4^k pixels, per side), receivers go in
-//!   squares of [`RECEIVER_BLOCK`] pixels, and each square gets one list of exact near
+//!   squares of [`RECEIVER_BLOCK`](crate::pairs::pyramid::RECEIVER_BLOCK) pixels, and each square gets one list of exact near
 //!   chunks and one of far tile summaries from [`Pyramid::gather`] with [`OPEN_ROWS`].
 //! - The near chunks are swept by the same [`MomentScatter`] as the exact path, with the
 //!   same f32 weights and distances, so near pairs land in the same bins with the same sums.
@@ -21,8 +21,8 @@
 //!
 //! [`MomentScatter`]: crate::pairs::MomentScatter
 
-use crate::pairs::pyramid::{squared_distance_spread, Opening, Pyramid, TileSide, RECEIVER_BLOCK};
-use crate::pairs::{Binner, LitPoints, Sources, BLOCK_POINTS, LANES};
+use crate::pairs::pyramid::{squared_distance_spread, Opening, Pyramid, TileList};
+use crate::pairs::{Binner, LitPoints, Sources, LANES};
 
 /// When a tile may stand for its points in a row: the opening of `render`'s far field for
 /// profiles with jumps (radius at most 0.4 of the distance, from 16 x 16 tiles up; 4 x 4
@@ -41,7 +41,6 @@ pub(crate) struct FarField {
     /// `edges[k]`: the smallest squared distance (pixel units) that the binner puts in bin
     /// k or above; one more entry closes the last bin.
     edges: Vec<Edge>,
-    open: Opening,
 }
 
 impl FarField {
@@ -67,24 +66,24 @@ impl FarField {
             }
         }
         let edges = bin_starts(binner).into_iter().map(Edge::new).collect();
-        FarField { pyramid, chunks, channels: channels.to_vec(), edges, open: OPEN_ROWS }
+        FarField { pyramid, chunks, channels: channels.to_vec(), edges }
     }
 
     /// Fill `near` and `far` with what the receivers inside the box [lo, hi] see: the near
-    /// chunks' points (padded to whole blocks of [`BLOCK_POINTS`]) and the far summaries.
+    /// chunks' points (padded to whole blocks of [`BLOCK_POINTS`](crate::pairs::BLOCK_POINTS)) and the far summaries.
     pub(crate) fn gather(
         &self,
         lo: [f64; 3],
         hi: [f64; 3],
         scratch: &mut Vec<u32>,
         near: &mut LitPoints,
-        far: &mut FarList,
+        far: &mut TileList,
     ) {
         scratch.clear();
         far.clear();
         let top = self.pyramid.top();
         for side in 0..2 {
-            self.pyramid.gather(top, side, 0, lo, hi, self.open, scratch, &mut |t| far.push(t, &self.channels));
+            self.pyramid.gather(top, side, 0, lo, hi, OPEN_ROWS, scratch, &mut |t| far.push(t, &self.channels));
         }
         near.x.clear();
         near.y.clear();
@@ -101,18 +100,9 @@ impl FarField {
             }
         }
         near.len = near.x.len();
+        // A chunk has LANES points, a sweep block two chunks.
+        near.pad_to_blocks();
         far.pad();
-        // A chunk has LANES points, a sweep block two chunks: pad with a zero-weight copy of
-        // a real point (distances stay in range).
-        if !near.x.len().is_multiple_of(BLOCK_POINTS) {
-            let (x, y, z) = (near.x[0], near.y[0], near.z[0]);
-            while !near.x.len().is_multiple_of(BLOCK_POINTS) {
-                near.x.push(x);
-                near.y.push(y);
-                near.z.push(z);
-                near.weights.iter_mut().for_each(|w| w.push(0.0));
-            }
-        }
     }
 
     /// Add the far tiles of `far`, seen from receiver `r` (pixel units), to the per-bin sums
@@ -121,7 +111,7 @@ impl FarField {
     pub(crate) fn deposit<const R: usize, const S: usize>(
         &self,
         binner: &Binner,
-        far: &FarList,
+        far: &TileList,
         r: [f64; 3],
         steps: &mut Steps,
         sums: &mut [f64],
@@ -249,52 +239,6 @@ fn bin_starts(binner: &Binner) -> Vec<f64> {
     starts
 }
 
-/// Far tile summaries of one receiver square in the weight-basis channels, SoA, padded to
-/// whole chunks of [`LANES`] with zero-weight copies of the last tile.
-#[derive(Default)]
-pub(crate) struct FarList {
-    c: [Vec<f64>; 3],
-    /// `k[p][t]`: weight of channel p.
-    k: [Vec<f64>; 3],
-    /// Second moments per unit weight (xx, yy, zz, xy, xz, yz), and their trace.
-    m: [Vec<f64>; 6],
-    trace: Vec<f64>,
-}
-
-impl FarList {
-    fn push(&mut self, t: &TileSide, channels: &[usize]) {
-        for d in 0..3 {
-            self.c[d].push(t.c[d]);
-        }
-        for (p, k) in self.k.iter_mut().enumerate() {
-            k.push(channels.get(p).map_or(0.0, |&ch| t.k[ch]));
-        }
-        for e in 0..6 {
-            self.m[e].push(t.m[e]);
-        }
-        self.trace.push(t.m[0] + t.m[1] + t.m[2]);
-    }
-
-    pub(crate) fn len(&self) -> usize {
-        self.trace.len()
-    }
-
-    fn clear(&mut self) {
-        self.c.iter_mut().chain(&mut self.k).chain(&mut self.m).for_each(Vec::clear);
-        self.trace.clear();
-    }
-
-    fn pad(&mut self) {
-        let Some(last) = self.len().checked_sub(1) else { return };
-        while !self.len().is_multiple_of(LANES) {
-            let copy = |v: &mut Vec<f64>| v.push(v[last]);
-            self.c.iter_mut().chain(&mut self.m).for_each(copy);
-            copy(&mut self.trace);
-            self.k.iter_mut().for_each(|k| k.push(0.0));
-        }
-    }
-}
-
 /// Steps of the far density per bin and channel, for [`FarField::deposit`]: the sums of
 /// rho, rho v and rho v^1.5 over the steps at v inside the bin (rho the change of density).
 #[derive(Default)]
@@ -332,27 +276,6 @@ impl Steps {
     fn get(&self, bin: usize, p: usize) -> [f64; 3] {
         self.values[bin * self.rank + p]
     }
-}
-
-/// The receivers grouped by squares of [`RECEIVER_BLOCK`] pixels of an image `width` wide
-/// (squares row-major, receivers in their given order inside): the permutation (the k-th
-/// receiver in square order is receiver `order[k]`) and the start of each square, then the
-/// end.
-pub(crate) fn receiver_squares(pixels: &[u32], width: usize) -> (Vec<usize>, Vec<usize>) {
-    let square = |p: u32| {
-        let (row, col) = (p as usize / width, p as usize % width);
-        (row / RECEIVER_BLOCK, col / RECEIVER_BLOCK)
-    };
-    let mut order: Vec<usize> = (0..pixels.len()).collect();
-    order.sort_by_key(|&i| (square(pixels[i]), i));
-    let mut starts = vec![0];
-    for k in 1..order.len() {
-        if square(pixels[order[k]]) != square(pixels[order[k - 1]]) {
-            starts.push(k);
-        }
-    }
-    starts.push(order.len());
-    (order, starts)
 }
 
 #[cfg(test)]

@@ -24,8 +24,9 @@
 use bssrdf_api::{Basis, BasisKind, KernelProjection, Progress, Surface};
 use rayon::prelude::*;
 
-use super::far::{receiver_squares, FarField, FarList, Steps};
+use super::far::{FarField, Steps};
 use super::projection::{finish_projection, project_block, projected_channels, scale_single_channel, ProjAcc};
+use crate::pairs::pyramid::{receiver_squares, TileList};
 use crate::pairs::{dispatch, BinInfo, Binner, Kernel, LitPoints, MomentScatter, Receivers, Sources, WeightBasis};
 
 /// Fine projection bins: quantum 0 is r < pixel_size / 4 (u < 2^-4 px^2), then 2^4 slices
@@ -100,8 +101,7 @@ struct Setup<'a> {
     basis: Basis,
     ps: f64,
     weights: &'a WeightBasis,
-    /// What a receiver's histogram sweeps.
-    sources: SourceSweep<'a>,
+
     rec: &'a Receivers,
     binner: Binner,
     info: Vec<Option<BinInfo>>,
@@ -113,11 +113,12 @@ struct Setup<'a> {
     projection: bool,
 }
 
-/// The sources of an assembly: every lit point (`exact`), or the far field, whose jobs carry
-/// the near points and far tiles of their square of receivers.
-enum SourceSweep<'a> {
-    AllPairs(&'a LitPoints),
-    FarField(&'a FarField),
+/// What the receivers of a block sweep: every lit point (`exact`), or the far field with the
+/// near points and far tiles of their square.
+#[derive(Clone, Copy)]
+enum Sweep<'b> {
+    AllPairs(&'b LitPoints),
+    FarField { field: &'b FarField, near: &'b LitPoints, far: &'b TileList },
 }
 
 struct BlockJob<'a, 'b, const R: usize, const S: usize> {
@@ -126,8 +127,7 @@ struct BlockJob<'a, 'b, const R: usize, const S: usize> {
     /// Receivers first..first + rows.len() / (3 m); rows laid out `[i][c][h]`.
     first: usize,
     rows: &'b mut [f64],
-    /// With the far field: the near points and far tiles that the block's receivers see.
-    lists: Option<(&'b LitPoints, &'b FarList)>,
+    sweep: Sweep<'b>,
 }
 
 impl Histogram {
@@ -155,14 +155,13 @@ impl<const R: usize, const S: usize> Kernel for BlockJob<'_, '_, R, S> {
             let w = &mut *self.worker;
             let this = &mut self.rows[b * 3 * m..(b + 1) * 3 * m];
             let at = (rx, ry, rz);
-            match (&s.sources, self.lists) {
-                (SourceSweep::AllPairs(points), _) => w.histogram.sweep::<R, S>(s.binner, points, at),
-                (SourceSweep::FarField(field), Some((near, far))) => {
+            match self.sweep {
+                Sweep::AllPairs(points) => w.histogram.sweep::<R, S>(s.binner, points, at),
+                Sweep::FarField { field, near, far } => {
                     w.histogram.sweep::<R, S>(s.binner, near, at);
                     let r = [rx as f64, ry as f64, rz as f64];
                     field.deposit::<R, S>(&s.binner, far, r, &mut w.steps, &mut w.histogram.sums);
                 }
-                (SourceSweep::FarField(_), None) => unreachable!("a far-field job carries its square's lists"),
             }
             let h = &mut w.histogram;
             hist_rows::<R, S>(&s.basis, s.ps, &s.cells, s.smooth.as_ref(), &h.sums, &mut h.basis_rows);
@@ -338,45 +337,34 @@ pub(crate) fn assemble(
     let smooth = is_smooth(&basis).then(|| SmoothTable::new(&basis, ps, &info));
     let weights = WeightBasis::new(src);
     let size = (surface.width(), surface.height());
-    if exact {
-        let points = LitPoints::new(src, &weights);
-        let setup = Setup {
-            basis,
-            ps,
-            weights: &weights,
-            sources: SourceSweep::AllPairs(&points),
-            rec,
-            binner,
-            info,
-            cells,
-            smooth,
-            projection,
-        };
-        return match weights.rank() {
-            0 | 1 => assemble_with::<1, 2>(&setup, progress),
-            2 => assemble_with::<2, 4>(&setup, progress),
-            _ => assemble_with::<3, 8>(&setup, progress),
-        };
-    }
-    let field = FarField::new(src, size, &weights.channels, &binner);
-    let (order, starts) = receiver_squares(&rec.pixel, size.0);
-    let squared = rec.permuted(&order);
+    // The far field, and the receivers square by square (the k-th is receiver order[k]).
+    let far = (!exact).then(|| {
+        let (order, starts) = receiver_squares(&rec.pixel, size.0);
+        (FarField::new(src, size, &weights.channels, &binner), rec.permuted(&order), order, starts)
+    });
     let setup = Setup {
         basis,
         ps,
         weights: &weights,
-        sources: SourceSweep::FarField(&field),
-        rec: &squared,
+        rec: far.as_ref().map_or(rec, |(_, squared, _, _)| squared),
         binner,
         info,
         cells,
         smooth,
         projection,
     };
+    let Some((field, _, order, starts)) = &far else {
+        let points = LitPoints::new(src, &weights);
+        return match weights.rank() {
+            0 | 1 => assemble_with::<1, 2>(&setup, &points, progress),
+            2 => assemble_with::<2, 4>(&setup, &points, progress),
+            _ => assemble_with::<3, 8>(&setup, &points, progress),
+        };
+    };
     let out = match weights.rank() {
-        0 | 1 => assemble_far_with::<1, 2>(&setup, &starts, progress),
-        2 => assemble_far_with::<2, 4>(&setup, &starts, progress),
-        _ => assemble_far_with::<3, 8>(&setup, &starts, progress),
+        0 | 1 => assemble_far_with::<1, 2>(&setup, field, starts, progress),
+        2 => assemble_far_with::<2, 4>(&setup, field, starts, progress),
+        _ => assemble_far_with::<3, 8>(&setup, field, starts, progress),
     };
     // Back to the receivers' order.
     let row_len = 3 * basis.count;
@@ -419,11 +407,11 @@ fn merge_projection(setup: &Setup, partials: Vec<Option<ProjAcc>>) -> Option<[Ke
 /// and one far list. Rows come out in the order of `setup.rec`.
 fn assemble_far_with<const R: usize, const S: usize>(
     setup: &Setup,
+    field: &FarField,
     starts: &[usize],
     progress: &Progress,
 ) -> Assembled {
     let (m, n) = (setup.basis.count, setup.rec.len());
-    let SourceSweep::FarField(field) = setup.sources else { unreachable!("assemble_far_with runs the far field") };
     let rec = setup.rec;
     let row_len = 3 * m;
     let mut rows = vec![0.0; n * row_len];
@@ -445,21 +433,20 @@ fn assemble_far_with<const R: usize, const S: usize>(
             let mut worker = new_worker::<R, S>(setup);
             let mut scratch = Vec::new();
             let mut near = LitPoints { len: 0, x: vec![], y: vec![], z: vec![], weights: vec![] };
-            let mut far = FarList::default();
+            let mut far = TileList::default();
             for q in range {
                 let (first, end) = (starts[q], starts[q + 1]);
-                let mut lo = [f64::INFINITY; 3];
-                let mut hi = [f64::NEG_INFINITY; 3];
-                for i in first..end {
-                    for (d, v) in [rec.x[i], rec.y[i], rec.z[i]].into_iter().enumerate() {
-                        lo[d] = lo[d].min(v as f64);
-                        hi[d] = hi[d].max(v as f64);
-                    }
-                }
+                let (lo, hi) = rec.bounding_box(first..end);
                 field.gather(lo, hi, &mut scratch, &mut near, &mut far);
                 let (rows, tail) = std::mem::take(&mut out).split_at_mut((end - first) * row_len);
                 out = tail;
-                let mut job = BlockJob::<R, S> { setup, worker: &mut worker, first, rows, lists: Some((&near, &far)) };
+                let mut job = BlockJob::<R, S> {
+                    setup,
+                    worker: &mut worker,
+                    first,
+                    rows,
+                    sweep: Sweep::FarField { field, near: &near, far: &far },
+                };
                 dispatch(&mut job);
                 progress.advance((end - first) as u64);
             }
@@ -470,7 +457,7 @@ fn assemble_far_with<const R: usize, const S: usize>(
 }
 
 /// [`assemble`] for a weight basis of R channels, histogram slots of S floats.
-fn assemble_with<const R: usize, const S: usize>(setup: &Setup, progress: &Progress) -> Assembled {
+fn assemble_with<const R: usize, const S: usize>(setup: &Setup, points: &LitPoints, progress: &Progress) -> Assembled {
     let (m, n) = (setup.basis.count, setup.rec.len());
     let mut rows = vec![0.0; n * 3 * m];
     // The projection sums over all receivers; partial sums over a fixed partition, added in
@@ -486,7 +473,8 @@ fn assemble_with<const R: usize, const S: usize>(setup: &Setup, progress: &Progr
             for (b, out) in out.chunks_mut(row_len).enumerate() {
                 let first = (segment * blocks_per_segment + b) * BLOCK;
                 let receivers = out.len() / (3 * m);
-                let mut job = BlockJob::<R, S> { setup, worker: &mut worker, first, rows: out, lists: None };
+                let mut job =
+                    BlockJob::<R, S> { setup, worker: &mut worker, first, rows: out, sweep: Sweep::AllPairs(points) };
                 dispatch(&mut job);
                 progress.advance(receivers as u64);
             }
